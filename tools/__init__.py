@@ -1,0 +1,1 @@
+"""Command-line tools (installed as package ``otsm_tools``): bench, trace, vcan helpers."""
