@@ -1,0 +1,24 @@
+# alpha = 0.3 < 0.5: no sliding along the curve, the trajectory twists into the origin.
+# Otherwise the paper's reference example: m = 0.1, U = 1, start (-1, 0), set point at the origin,
+# 1 kHz, forward Euler. Time-optimal settling time from (-1, 0): 2*sqrt(m*|x1|/U) = 0.632 s.
+name: twisting_alpha03
+description: "OTSM with alpha = 0.3 (< 0.5): twisting convergence, no perturbation"
+duration_s: 2.0
+
+controller:
+  axis: {node_id: 0}
+  mass: 0.1              # model mass m
+  force_bound: 1.0       # control bound U
+  law: {kind: otsm, alpha: 0.3}
+  setpoint: {position: 0.0, velocity: 0.0}
+  period_us: 1000        # 1 kHz
+
+plant:
+  axis: {node_id: 0}
+  mass: 0.1
+  force_bound: 1.0
+  initial: {position: -1.0, velocity: 0.0}
+  integrator: euler      # the paper's first-order Euler solver
+  period_us: 1000
+  seed: 0
+  perturbation: {}

@@ -1,0 +1,7 @@
+# expect-key: line 7, column
+# expect: invalid YAML
+mass: 0.1
+force_bound: 1.0
+law:
+  alpha: 0.6
+    beta: 1

@@ -1,0 +1,3 @@
+# expect-key: mass
+# expect: required key is missing
+# nothing here

@@ -1,0 +1,3 @@
+# expect-key: force_bound
+# expect: required key is missing
+mass: 0.1

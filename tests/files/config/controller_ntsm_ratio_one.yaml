@@ -1,0 +1,5 @@
+# expect-key: law.p
+# expect: 1 < p/q < 2
+mass: 0.1
+force_bound: 1.0
+law: {kind: ntsm, p: 3, q: 3}

@@ -1,0 +1,3 @@
+# expect-key: (top level)
+# expect: expected a mapping
+- mass: 0.1

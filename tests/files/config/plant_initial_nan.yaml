@@ -1,0 +1,5 @@
+# expect-key: initial.position
+# expect: must be finite
+mass: 0.1
+force_bound: 1.0
+initial: {position: .nan}

@@ -1,0 +1,4 @@
+# expect-key: mass
+# expect: must be > 0
+mass: -0.1
+force_bound: 1.0

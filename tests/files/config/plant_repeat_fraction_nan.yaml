@@ -1,0 +1,5 @@
+# expect-key: faults.repeat_counter_fraction
+# expect: must be finite
+mass: 0.1
+force_bound: 1.0
+faults: {repeat_counter_fraction: .nan}

@@ -1,0 +1,4 @@
+# expect-key: duration_s
+# expect: must be > 0
+name: x
+duration_s: 0

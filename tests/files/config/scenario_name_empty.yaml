@@ -1,0 +1,3 @@
+# expect-key: name
+# expect: must not be empty
+name: ""

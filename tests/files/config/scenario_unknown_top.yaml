@@ -1,0 +1,4 @@
+# expect-key: contoller
+# expect: did you mean 'controller'
+name: x
+contoller: {}
