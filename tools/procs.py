@@ -1,0 +1,116 @@
+"""Child-process supervision for the bench: start, wait for sd_notify READY, stop, collect.
+
+Each child gets its own ``NOTIFY_SOCKET`` (a datagram socket in the run directory), so the bench
+knows exactly when the controller's and the emulator's loops run, the same way systemd does.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class Child:
+    """One supervised process with its notify socket and log file."""
+
+    name: str
+    argv: list[str]
+    run_dir: Path
+    env: dict[str, str] = field(default_factory=dict)
+    proc: subprocess.Popen | None = None
+    notify: socket.socket | None = None
+    ready: bool = False
+    status: str = ""
+    messages: list[str] = field(default_factory=list)
+    returncode: int | None = None
+
+    @property
+    def log_path(self) -> Path:
+        return self.run_dir / f"{self.name}.log"
+
+    def start(self) -> None:
+        sock_path = self.run_dir / f"{self.name}.notify"
+        if sock_path.exists():
+            sock_path.unlink()
+        self.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.notify.bind(str(sock_path))
+        self.notify.setblocking(False)
+        env = dict(os.environ)
+        env.update(self.env)
+        env["NOTIFY_SOCKET"] = str(sock_path)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        log = open(self.log_path, "wb")  # noqa: SIM115 - lives as long as the child
+        self.proc = subprocess.Popen(
+            self.argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        log.close()
+
+    def poll_notify(self) -> None:
+        """Drain the notify socket: READY=1 and STATUS= lines."""
+        if self.notify is None:
+            return
+        while True:
+            try:
+                data = self.notify.recv(4096)
+            except (BlockingIOError, OSError):
+                return
+            for line in data.decode("utf-8", "replace").splitlines():
+                self.messages.append(line)
+                if line == "READY=1":
+                    self.ready = True
+                elif line.startswith("STATUS="):
+                    self.status = line[len("STATUS=") :]
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def terminate(self, timeout: float = 10.0) -> int:
+        """SIGTERM, wait, SIGKILL as last resort. Returns the exit code."""
+        if self.proc is None:
+            return -1
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        self.returncode = self.proc.returncode
+        self.poll_notify()
+        if self.notify is not None:
+            self.notify.close()
+            self.notify = None
+        return self.returncode
+
+    def log_tail(self, lines: int = 20) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(text[-lines:])
+
+
+def wait_ready(children: list[Child], timeout: float) -> Child | None:
+    """Wait until every child said READY=1. Returns the first one that died or timed out."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        pending = []
+        for c in children:
+            c.poll_notify()
+            if not c.alive() and not c.ready:
+                return c
+            if not c.ready:
+                pending.append(c)
+        if not pending:
+            return None
+        time.sleep(0.02)
+    for c in children:
+        if not c.ready:
+            return c
+    return None
