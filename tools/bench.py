@@ -1,0 +1,366 @@
+"""``otsm-bench``: the HIL bench — plant emulator, controller and MCAP recorder on one CAN channel.
+
+The three run as **separate processes** (the way they run on a real bench), each started with
+its own sd_notify socket so the bench knows when each loop really runs. After the run the bench
+stops them in the order a real stop happens (controller first: its last frame is the safe
+command; then the plant; the recorder last, so it sees both), then reads the MCAP trace and
+prints one report.
+
+Where the bus comes from (``--bus``):
+- ``auto`` (default): native SocketCAN when ``--channel`` (vcan0) is usable; else, when the kernel
+  has no CAN at all, the bench re-runs itself inside a user-mode-Linux guest with vcan0 up
+  (``tools/uml_run.py``) and says so;
+- ``socketcan``: the channel as given, fail if unusable;
+- ``uml``: always in the guest;
+- ``virtual``: python-can's in-process ``virtual`` bus — the three run as threads of this
+  process (python-can's virtual bus does not cross processes). For a quick look without vcan.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from otsm_tools.procs import Child, wait_ready
+
+EXIT_OK = 0
+EXIT_RUN_FAILED = 1
+EXIT_USAGE = 2
+
+
+def parse_logfmt(line: str) -> dict[str, str]:
+    """Parse one ``key=value key="quoted value"`` line (otsm_rt.log format)."""
+    out: dict[str, str] = {}
+    try:
+        tokens = shlex.split(line)
+    except ValueError:
+        tokens = line.split()
+    for tok in tokens:
+        k, sep, v = tok.partition("=")
+        if sep:
+            out[k] = v
+    return out
+
+
+def last_event(log_path: Path, name: str) -> dict[str, str]:
+    """The fields of the last ``event=<name>`` line in a child's log (empty if none)."""
+    found: dict[str, str] = {}
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return found
+    for line in lines:
+        if f"event={name}" in line:
+            fields = parse_logfmt(line[line.index("event=") :])
+            if fields.get("event") == name:
+                found = fields
+    return found
+
+
+def _num(v: str | None) -> float | None:
+    if v is None or v in ("None", "null", ""):
+        return None
+    try:
+        x = float(v)
+    except ValueError:
+        return None
+    return x if math.isfinite(x) else None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="otsm-bench",
+        description="Run plant emulator + controller + MCAP recorder on a CAN channel and report.",
+    )
+    p.add_argument("--scenario", default="friction",
+                   help="scenario name (config/scenarios) or YAML path [friction]")
+    p.add_argument("--duration", type=float, default=5.0, help="seconds of closed-loop run [5]")
+    p.add_argument("--channel", default=os.environ.get("CAN_CHANNEL", "vcan0"),
+                   help="CAN channel [vcan0]")
+    p.add_argument("--bus", choices=["auto", "socketcan", "uml", "virtual"], default="auto",
+                   help="where the bus comes from (see --help text above) [auto]")
+    p.add_argument("--out", type=Path, default=None,
+                   help="run directory for logs, MCAP and plots [out/bench-<time>]")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--no-plot", action="store_true", help="skip the PNG plots")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="scenario override, e.g. controller.law.alpha=0.5 (repeatable)")
+    p.add_argument("--plant-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument for otsm-plant, e.g. --plant-arg=--drop=0.01")
+    p.add_argument("--controller-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument for otsm-controller")
+    p.add_argument("--tol", type=float, default=1e-2, help="settling tolerance on |x1| [1e-2]")
+    p.add_argument("--ready-timeout", type=float, default=30.0,
+                   help="seconds to wait for READY=1 from each process [30]")
+    p.add_argument("--no-rt", action="store_true",
+                   help="run controller and plant without SCHED_FIFO/mlockall (they request it "
+                        "by default and fall back with a warning where it is not permitted)")
+    p.add_argument("--uml-timeout", type=float, default=600.0, help=argparse.SUPPRESS)
+    return p
+
+
+def _progress(enabled: bool, text: str) -> None:
+    if enabled:
+        sys.stderr.write("\r\033[K" + text)
+        sys.stderr.flush()
+
+
+def _say(text: str) -> None:
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
+
+
+def decide_bus(args: argparse.Namespace) -> tuple[str, str]:
+    """Return (mode, why): mode is socketcan | uml | virtual."""
+    if args.bus == "virtual":
+        return "virtual", "asked for --bus virtual (in-process python-can virtual bus)"
+    from otsm_tools.vcan import vcan_reason
+
+    reason = vcan_reason(args.channel)
+    if args.bus == "socketcan":
+        if reason:
+            raise SystemExit(f"otsm-bench: --bus socketcan: {args.channel} unusable: {reason}")
+        return "socketcan", f"native SocketCAN on {args.channel}"
+    if args.bus == "uml":
+        return "uml", "asked for --bus uml"
+    if reason is None:
+        return "socketcan", f"native SocketCAN on {args.channel}"
+    return "uml", f"{args.channel} unusable here ({reason}); running inside a user-mode-Linux guest"
+
+
+def run_in_uml(args: argparse.Namespace, argv: list[str], why: str) -> int:
+    from otsm_tools.uml_run import run_in_guest
+
+    _say(f"otsm-bench: {why}")
+    inner = [sys.executable, "-m", "otsm_tools.bench", *argv, "--bus", "socketcan"]
+    if args.out is None:
+        # The run dir must be on the host filesystem (the guest's /tmp is its own tmpfs).
+        args.out = default_out()
+        inner += ["--out", str(args.out)]
+    env = dict(os.environ)
+    env["OTSM_BENCH_MACHINE"] = "UML guest"
+    if sys.stderr.isatty() and not args.json:
+        env["OTSM_BENCH_PROGRESS"] = "1"  # the guest's stderr is a pipe; the user's is a terminal
+    return run_in_guest(inner, cwd=os.getcwd(), env=env, timeout=args.uml_timeout,
+                        channels=[args.channel])
+
+
+def default_out() -> Path:
+    return Path("out") / time.strftime("bench-%Y%m%d-%H%M%S")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        _say(f"otsm-bench: --duration: must be a positive number of seconds, got {args.duration}")
+        return EXIT_USAGE
+    # Validate the scenario on the host first: a bad file fails fast, before any guest boots.
+    from otsm_rt.config import ConfigError, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario, args.set)
+    except ConfigError as exc:
+        _say(f"otsm-bench: {exc}")
+        return EXIT_USAGE
+    try:
+        mode, why = decide_bus(args)
+    except SystemExit as exc:
+        _say(str(exc))
+        return EXIT_USAGE
+    if mode == "uml":
+        return run_in_uml(args, argv, why)
+    machine = os.environ.get("OTSM_BENCH_MACHINE") or ("host" if mode == "virtual" else "native")
+    out = (args.out or default_out()).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.json:
+        _say(f"otsm-bench: {why}; machine: {machine}; run dir {out}")
+    if mode == "virtual":
+        from otsm_tools.bench_virtual import run_virtual
+
+        run = run_virtual(args, scenario, out)
+    else:
+        run = run_processes(args, scenario, out)
+    report = build_report(args, scenario, out, run, mode, machine)
+    if args.json:
+        print(json.dumps(report, sort_keys=False))
+    else:
+        print(format_report(report))
+    return EXIT_OK if report["ok"] else EXIT_RUN_FAILED
+
+
+# ----------------------------------------------------------------------------------- processes
+
+
+def write_configs(scenario: Any, out: Path, channel: str, interface: str) -> tuple[Path, Path]:
+    """Write the scenario's controller and plant sections as standalone YAML files for the children."""
+    import yaml
+
+    from otsm_rt.config import to_dict
+
+    ctrl = to_dict(scenario.controller)
+    plant = to_dict(scenario.plant)
+    for section in (ctrl, plant):
+        section["bus"] = {**(section.get("bus") or {}), "interface": interface, "channel": channel}
+    cpath = out / "controller.yaml"
+    ppath = out / "plant.yaml"
+    cpath.write_text(yaml.safe_dump(ctrl, sort_keys=False))
+    ppath.write_text(yaml.safe_dump(plant, sort_keys=False))
+    return cpath, ppath
+
+
+def run_processes(args: argparse.Namespace, scenario: Any, out: Path) -> dict[str, Any]:
+    """Start recorder, controller, plant; run; stop in order; return what happened."""
+    cpath, ppath = write_configs(scenario, out, args.channel, "socketcan")
+    mcap = out / "run.mcap"
+    py = sys.executable
+    rt = ["--no-rt"] if args.no_rt else []
+    recorder = Child("recorder", [py, "-m", "otsm_tools.trace", "record", "--interface",
+                                  "socketcan", "--channel", args.channel, "--out", str(mcap),
+                                  "--config", str(cpath), "--config", str(ppath),
+                                  "--meta", f"scenario={scenario.name}"], out)
+    controller = Child("controller", [py, "-m", "otsm_rt.controller", "--config", str(cpath),
+                                      "--interface", "socketcan", "--channel", args.channel,
+                                      "--auto-enable", *rt, *args.controller_arg], out)
+    plant = Child("plant", [py, "-m", "plant_emulator", "--config", str(ppath), "--interface",
+                            "socketcan", "--channel", args.channel, *rt, *args.plant_arg], out)
+    children = [recorder, controller, plant]
+    tty = (sys.stderr.isatty() or os.environ.get("OTSM_BENCH_PROGRESS") == "1") and not args.json
+    result: dict[str, Any] = {"children": children, "mcap": mcap, "errors": []}
+    try:
+        # Recorder and controller first, so the trace and the loop see the plant's first frame.
+        for c in (recorder, controller):
+            c.start()
+        bad = wait_ready([recorder, controller], args.ready_timeout)
+        if bad is None:
+            plant.start()
+            bad = wait_ready([plant], args.ready_timeout)
+        if bad is not None:
+            result["errors"].append(
+                f"{bad.name} did not become ready (exit {bad.proc.poll() if bad.proc else None}):"
+                f"\n{bad.log_tail()}")
+            return result
+        t0 = time.monotonic()
+        while (elapsed := time.monotonic() - t0) < args.duration:
+            for c in children:
+                c.poll_notify()
+                if not c.alive():
+                    result["errors"].append(f"{c.name} died during the run (exit "
+                                            f"{c.proc.poll()}):\n{c.log_tail()}")
+                    return result
+            _progress(tty, f"  {elapsed:5.1f}/{args.duration:.1f} s  " + "  ".join(
+                f"{c.name}: {c.status or 'running'}" for c in children))
+            time.sleep(0.1)
+        _progress(tty, "")
+    finally:
+        for c in (controller, plant, recorder):  # controller first: its last frame is safe
+            if c.proc is not None:
+                c.terminate()
+                if c.proc is not None and c.returncode not in (0, None):
+                    result["errors"].append(f"{c.name} exited {c.returncode}:\n{c.log_tail()}")
+    return result
+
+
+# -------------------------------------------------------------------------------------- report
+
+
+def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[str, Any],
+                 mode: str, machine: str) -> dict[str, Any]:
+    from otsm_tools.bench_report import trace_metrics
+
+    mcap: Path = run["mcap"]
+    errors = list(run["errors"])
+    report: dict[str, Any] = {
+        "scenario": scenario.name,
+        "bus": mode,
+        "machine": machine,
+        "channel": args.channel if mode != "virtual" else "virtual",
+        "duration_s": args.duration,
+        "alpha": scenario.controller.law.alpha,
+        "time_optimal_s": (2.0 * math.sqrt(scenario.controller.mass
+                                           * abs(scenario.plant.initial_position
+                                                 - scenario.controller.setpoint.position)
+                                           / scenario.controller.force_bound)
+                           if scenario.plant.initial_velocity == 0 else None),
+    }
+    metrics: dict[str, Any] = {}
+    if mcap.exists():
+        try:
+            metrics = trace_metrics(mcap, scenario, tol=args.tol,
+                                    plot_dir=None if args.no_plot else out / "plots")
+        except Exception as exc:  # a broken trace is a failed run, reported, not a traceback
+            errors.append(f"reading {mcap}: {exc}")
+    else:
+        errors.append(f"no trace written at {mcap}")
+    report.update(metrics)
+    for c in run.get("children", []):
+        stats = last_event(c.log_path, "stats")
+        if c.name == "plant" and stats:
+            report["period_lateness_us"] = {
+                k: _num(stats.get(f"lateness_{k}_us")) for k in ("p50", "p99", "p999", "max")}
+            report["missed_periods"] = int(_num(stats.get("missed_periods")) or 0)
+            report["plant_stats"] = stats
+        if c.name == "controller" and stats:
+            report["controller_stats"] = stats
+            report["controller_faults"] = stats.get("faults")
+            report.setdefault("controller_cpu_percent", _num(stats.get("cpu_percent")))
+    report.setdefault("missed_periods", None)
+    report.setdefault("period_lateness_us", None)
+    report["mcap"] = str(mcap)
+    report["plots"] = str(out / "plots") if not args.no_plot and mcap.exists() else None
+    report["logs"] = {c.name: str(c.log_path) for c in run.get("children", [])}
+    report["errors"] = errors
+    report["settled"] = report.get("settling_time_s") is not None
+    report["ok"] = not errors and report["settled"]
+    return report
+
+
+def _fmt_dist(d: dict[str, Any] | None) -> str:
+    if not d:
+        return "n/a"
+    return "  ".join(f"{k} {v:.1f}" if isinstance(v, int | float) else f"{k} n/a"
+                     for k, v in d.items() if k in ("p50", "p99", "p999", "max"))
+
+
+def format_report(r: dict[str, Any]) -> str:
+    st = r.get("settling_time_s")
+    to = r.get("time_optimal_s")
+    lines = [
+        f"otsm-bench  scenario={r['scenario']}  bus={r['bus']} ({r['machine']})  "
+        f"channel={r['channel']}  duration={r['duration_s']} s  alpha={r['alpha']}",
+        f"  settling time     {st:.3f} s" if isinstance(st, float) else "  settling time     never",
+    ]
+    if isinstance(st, float) and to:
+        lines[-1] += f"   ({st / to:.2f}x the time-optimal {to:.3f} s)"
+    fx = r.get("final_abs_x1")
+    lines += [
+        f"  final |x1|        {fx:.3g}" if isinstance(fx, float) else "  final |x1|        n/a",
+        f"  regime            {r.get('regime', 'n/a')}",
+        f"  max |u|           {r.get('max_abs_u', 'n/a')}",
+        f"  reaction latency  {_fmt_dist(r.get('reaction_latency_us'))}  (us)",
+        f"  period lateness   {_fmt_dist(r.get('period_lateness_us'))}  (us)",
+        f"  missed periods    {r.get('missed_periods')}",
+        f"  rejected frames   {r.get('rejected_frames')}",
+        f"  trace             {r['mcap']}",
+    ]
+    if r.get("plots"):
+        lines.append(f"  plots             {r['plots']}")
+    for e in r.get("errors", []):
+        lines.append(f"  ERROR: {e}")
+    if r.get("controller_faults") not in (None, "none", "0", ""):
+        lines.append(f"  controller faults {r['controller_faults']}")
+    verdict = "ok" if r["ok"] else ("FAILED: did not settle" if not r.get("errors") else "FAILED")
+    lines.append("  result            " + verdict)
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
