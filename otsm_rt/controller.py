@@ -1,0 +1,858 @@
+"""``otsm-controller``: encoder frames in, bounded force commands out, with watchdogs and a safe state.
+
+Two halves, moteus/python-can style:
+
+* :class:`ControllerCore` -- the whole state machine, **I/O-free**. ``on_message(msg, now)`` and
+  ``on_timer(now)`` return the frames to send; ``next_deadline()`` says when the timer is due.
+  Time is injected (monotonic seconds), so tests drive it deterministically frame by frame.
+* :func:`run` -- the real-time loop, the only place with I/O: block in ``bus.recv`` until the next
+  deadline, feed the core, hand what it returns to the socket at once, ping the systemd watchdog
+  from the loop itself (a stalled loop stops the pings), survive bus errors.
+
+Lifecycle (CiA 402 / ros2_control style)::
+
+    INIT --valid Encoder--> READY --ENABLE (or --auto-enable)--> ACTIVE
+    READY/ACTIVE --fault--> FAULT --CLEAR_FAULT--> READY (INIT while feedback is stale)
+    ACTIVE --DISABLE--> READY;  any --STOP / SIGTERM--> safe command, STOPPED, exit 0
+
+Outside ACTIVE every command is u = 0 with the safe flag. In ACTIVE u is the law's output on the
+set-point-shifted state, clamped to [-U, U], never NaN. A rejected frame is counted and never
+changes the output (no command answers it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import can
+
+from otsm_rt import codec, laws, validate
+from otsm_rt import log as olog
+from otsm_rt.bus import (
+    CAN_ERR_BUSOFF,
+    CAN_ERR_CRTL,
+    CAN_ERR_CRTL_ACTIVE,
+    CAN_ERR_RESTARTED,
+    BusOpenError,
+    describe,
+    open_bus,
+    resolve_bus,
+    send_final,
+)
+from otsm_rt.codec import ControlCmd, Fault, MsgType, Reject, State, Target
+from otsm_rt.config import ConfigError, ControllerConfig, load_controller_config
+from otsm_rt.stats import Ring
+
+__all__ = [
+    "ControllerCore",
+    "LoopHooks",
+    "build_parser",
+    "fault_names",
+    "install_signal_handlers",
+    "main",
+    "run",
+]
+
+PROG = "otsm-controller"
+LATENCY_RING = 1 << 16          # ~65 s of 1 kHz samples (512 KiB, allocated once)
+REGIME_WINDOW_S = 0.2           # RegimeTracker window (samples = this / period)
+MAX_RECV_TIMEOUT_S = 0.1        # upper bound on one bus.recv: stop/signal latency
+REOPEN_BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0)
+SEND_FAILURES_BEFORE_REOPEN = 200   # consecutive failed sends that mean "the backend is gone"
+SETPOINT_LOG_INTERVAL_S = 1.0
+
+_log = olog.get_logger("otsm.controller")
+
+# Hot-path constants: module globals are cheaper to reach than enum class attributes.
+_INIT, _READY, _ACTIVE, _FAULT, _STOPPED = (State.INIT, State.READY, State.ACTIVE, State.FAULT,
+                                            State.STOPPED)
+_F_LIMIT = Fault.LIMIT
+_ForceCommand = codec.ForceCommand
+_encode = codec.encode
+
+
+def fault_names(faults: int) -> str:
+    """``FEEDBACK_TIMEOUT|LIMIT`` (``none`` for 0): the cause spelled out for logs and STATUS=."""
+    if not faults:
+        return "none"
+    return "|".join(f.name for f in Fault if f.value & faults and f.name)
+
+
+class ControllerCore:
+    """The controller's state machine: frames and time in, frames out. No I/O, no sleeping.
+
+    ``now`` is monotonic seconds (any origin; tests use 0.0). Receive timestamps
+    (``msg.timestamp``) are only used for the reaction-latency figure, in :meth:`on_sent`.
+    """
+
+    def __init__(self, cfg: ControllerConfig, *, auto_enable: bool = False,
+                 log: Any = None, now: float = 0.0,
+                 latency_capacity: int = LATENCY_RING) -> None:
+        self.cfg = cfg
+        self.log = log if log is not None else _log
+        self.node_id = node = cfg.node_id
+        self.auto_enable = auto_enable
+        self.U = float(cfg.force_bound)
+        self.period = float(cfg.period_s)
+        self.timeout = float(cfg.watchdog.feedback_timeout_periods) * self.period
+        self.status_period = 1.0 / float(cfg.watchdog.status_rate_hz)
+        self._law = laws.make_law(cfg.law, cfg.mass, cfg.force_bound)
+        self._control = self._law.control
+        self.regime = laws.RegimeTracker(max(2, int(round(REGIME_WINDOW_S / self.period))))
+        self.validator = validate.RxValidator(
+            node, (MsgType.ENCODER, MsgType.SETPOINT, MsgType.CONTROL))
+        self._enc_id = codec.frame_id(node, MsgType.ENCODER)
+        self._sp_id = codec.frame_id(node, MsgType.SETPOINT)
+        self._ctl_id = codec.frame_id(node, MsgType.CONTROL)
+        self._ids = frozenset((self._enc_id, self._sp_id, self._ctl_id))
+        lim = cfg.limits
+        self._pmin = lim.position_min
+        self._pmax = lim.position_max
+        self._vmax = lim.velocity_max
+        self.sp_position = float(cfg.setpoint.position)
+        self.sp_velocity = float(cfg.setpoint.velocity)
+        # lifecycle
+        self.state = State.INIT
+        self.faults = 0
+        self.revision = 0               # bumps on every state/fault change (STATUS= updates)
+        self.stop_requested = False
+        self.stop_reason: str | None = None
+        # feedback watchdog
+        self._fb_last: float | None = None
+        self._fb_lost = False
+        self._next_safe = math.inf
+        self.last_answered = 0          # alive counter of the last valid encoder frame
+        self.last_position = math.nan
+        self.last_velocity = math.nan
+        self.last_force = 0.0
+        self.last_s = math.nan
+        self.drive_status = 0           # Encoder.status nibble (0 = drive OK), logged on change
+        # reject-rate window over the last N received frames of our ids: O(1) ring of 0/1
+        self._win = bytearray(cfg.watchdog.reject_window)
+        self._win_i = 0
+        self._win_ones = 0
+        self._reject_max = cfg.watchdog.reject_max
+        # tx
+        self._cmd_ctr = codec.AliveCounter()
+        self._status_ctr = codec.AliveCounter()
+        self._rejects_ctr = codec.AliveCounter()
+        self._reasons = tuple(Reject)
+        self._reason_i = 0
+        self._next_status = now
+        self._answer: can.Message | None = None
+        self._answer_rx = 0.0
+        # bus health
+        self.bus_failing = False        # sends/receives failing right now
+        self.controller_bus_off = False  # CAN controller reported bus-off, no restart seen yet
+        self.consecutive_send_failures = 0
+        # statistics
+        self.latency_us = Ring(latency_capacity)
+        self.last_latency_us = 0.0
+        self.cycles = 0                 # encoder frames answered
+        self.commands = 0               # ForceCommand frames emitted (answers + timed safe)
+        self.safe_commands = 0
+        self.status_frames = 0
+        self.error_frames = 0
+        self.foreign_frames = 0
+        self.send_failures = 0
+        self.setpoint_rejected = 0
+        self.latency_discarded = 0
+        self.internal_errors = 0
+        self._sp_log_at = -math.inf
+        self._sp_log_skipped = 0
+
+    # ------------------------------------------------------------------ public API
+    def start(self, now: float) -> None:
+        """Rebase the timers to the loop's clock (first status frame due at once)."""
+        self._next_status = now
+        if self._fb_last is not None:
+            self._fb_last = now
+
+    @property
+    def healthy(self) -> bool:
+        """False after an internal error: the loop then stops the systemd watchdog pings."""
+        return not (self.faults & Fault.INTERNAL)
+
+    @property
+    def safe(self) -> bool:
+        return self.state != State.ACTIVE
+
+    def next_deadline(self) -> float:
+        """When :meth:`on_timer` must run next (monotonic seconds)."""
+        d = self._next_status
+        if self._fb_lost:
+            if self.state == State.FAULT and self._next_safe < d:
+                d = self._next_safe
+        elif self._fb_last is not None and self.state != State.INIT:
+            t = self._fb_last + self.timeout
+            if t < d:
+                d = t
+        return d
+
+    def on_message(self, msg: can.Message, now: float) -> list[can.Message]:
+        """One received frame -> frames to send now (usually one ForceCommand or nothing)."""
+        if msg.is_error_frame:
+            return self._on_error_frame(msg, now)
+        if msg.arbitration_id not in self._ids:
+            # Not ours (a backend without filtering, or a shared bus): ignore, not a reject.
+            self.foreign_frames += 1
+            return []
+        frame = self.validator.check(msg)
+        if frame is None:
+            return self._on_rejected(now)
+        self._window_push(0)
+        aid = msg.arbitration_id
+        if aid == self._enc_id:
+            return self._on_encoder(frame, msg, now)
+        if aid == self._sp_id:
+            return self._on_setpoint(frame, now)
+        return self._on_control(frame, now)
+
+    def on_timer(self, now: float) -> list[can.Message]:
+        """Watchdog, periodic safe commands while feedback is lost, status frames."""
+        out: list[can.Message] = []
+        if self._fb_lost:
+            if self.state == State.FAULT and now >= self._next_safe:
+                out.append(self._safe_command())
+                nxt = self._next_safe + self.period
+                self._next_safe = nxt if nxt > now else now + self.period
+        elif (self._fb_last is not None and self.state != State.INIT
+              and now >= self._fb_last + self.timeout):
+            self._fb_lost = True
+            self.validator.reset_sequence(MsgType.ENCODER)
+            silent_ms = (now - self._fb_last) * 1e3
+            self._fault(Fault.FEEDBACK_TIMEOUT, "no valid encoder frame",
+                        silent_ms=round(silent_ms, 3), timeout_ms=round(self.timeout * 1e3, 3))
+            out.append(self._safe_command())
+            self._next_safe = now + self.period
+        if now >= self._next_status:
+            out.append(self._status_frame())
+            out.append(self._rejects_frame())
+            nxt = self._next_status + self.status_period
+            self._next_status = nxt if nxt > now else now + self.status_period
+        return out
+
+    def on_sent(self, msg: can.Message, t_wall: float) -> None:
+        """The loop handed *msg* to the socket at wall time *t_wall* (receive-timestamp domain)."""
+        if self.consecutive_send_failures or self.bus_failing:
+            self.consecutive_send_failures = 0
+            if self.bus_failing:
+                self.bus_failing = False
+                olog.event(self.log, "bus_recovered", detail="send succeeded again")
+        if msg is self._answer:
+            self._answer = None
+            lat = t_wall - self._answer_rx
+            if 0.0 <= lat < 1.0:
+                us = lat * 1e6
+                self.latency_us.push(us)
+                self.last_latency_us = us
+            else:  # no usable receive timestamp (clock step, backend without timestamps)
+                self.latency_discarded += 1
+
+    def on_send_error(self, msg: can.Message, exc: BaseException, now: float) -> None:
+        """A send failed: FAULT(BUS_OFF). Commands are re-sent by the normal schedule."""
+        self.send_failures += 1
+        self.consecutive_send_failures += 1
+        if msg is self._answer:
+            self._answer = None
+        if not self.bus_failing:
+            self.bus_failing = True
+            self._fault(Fault.BUS_OFF, "send failed", error=str(exc) or type(exc).__name__)
+
+    def on_bus_down(self, exc: BaseException, now: float) -> None:
+        """Receiving failed (interface down, backend died): FAULT(BUS_OFF) until the bus is back."""
+        if not self.bus_failing:
+            self.bus_failing = True
+            self._fault(Fault.BUS_OFF, "receive failed", error=str(exc) or type(exc).__name__)
+
+    def on_bus_reopened(self, description: str) -> None:
+        self.bus_failing = False
+        self.consecutive_send_failures = 0
+        olog.event(self.log, "bus_reopened", bus=description)
+
+    def on_internal_error(self, exc: BaseException, now: float) -> list[can.Message]:
+        """A bug in a handler must not leave the axis driven: FAULT(INTERNAL), safe command."""
+        self.internal_errors += 1
+        if self.internal_errors == 1:
+            self.log.error("%s", olog.format_fields(
+                "internal_error", error=repr(exc),
+                where="".join(traceback.format_exception(exc)).strip().splitlines()[-3:]))
+        self._fault(Fault.INTERNAL, "exception in a handler", error=repr(exc))
+        return [self._safe_command()]
+
+    def request_stop(self, reason: str) -> None:
+        if not self.stop_requested:
+            self.stop_requested = True
+            self.stop_reason = reason
+            olog.event(self.log, "stop_requested", reason=reason)
+
+    def shutdown(self) -> list[can.Message]:
+        """Final frames: ControllerStatus(STOPPED), then the safe command -- the last on the bus."""
+        self._set_state(State.STOPPED, self.stop_reason or "shutdown")
+        return [self._status_frame(), self._safe_command()]
+
+    def status_line(self) -> str:
+        """One line for systemd's STATUS= (shown by ``systemctl status``)."""
+        return (f"{self.state.name} faults={fault_names(self.faults)} "
+                f"regime={self._regime_name()} rejected={self.validator.total_rejected} "
+                f"latency_us={self.last_latency_us:.0f}")
+
+    def stats(self) -> dict[str, Any]:
+        """Counters and the reaction-latency summary (microseconds), for tools and the stats line."""
+        v = self.validator
+        by_reason = {r.name: v.counts[r] for r in Reject if v.counts[r]}
+        return {
+            "state": self.state.name,
+            "faults": fault_names(self.faults),
+            "cycles": self.cycles,
+            "commands": self.commands,
+            "safe_commands": self.safe_commands,
+            "status_frames": self.status_frames,
+            "rejected_total": v.total_rejected,
+            "rejected_by_reason": by_reason,
+            "lost_frames": v.lost_frames,
+            "setpoint_rejected": self.setpoint_rejected,
+            "error_frames": self.error_frames,
+            "foreign_frames": self.foreign_frames,
+            "send_failures": self.send_failures,
+            "latency_discarded": self.latency_discarded,
+            "latency_us": self.latency_us.summary(),
+        }
+
+    # ------------------------------------------------------------------ handlers
+    def _on_encoder(self, frame: Any, msg: can.Message, now: float) -> list[can.Message]:
+        x = frame.position
+        v = frame.velocity
+        self.last_answered = frame.counter
+        self.last_position = x
+        self.last_velocity = v
+        self._fb_last = now
+        if frame.status != self.drive_status:
+            olog.event(self.log, "drive_status", level="warning" if frame.status else "info",
+                       old=self.drive_status, new=frame.status)
+            self.drive_status = frame.status
+        if self._fb_lost:
+            self._fb_lost = False
+            olog.event(self.log, "feedback_resumed", counter=frame.counter,
+                       state=self.state.name)
+        state = self.state
+        if state is _INIT:
+            self._set_state(_READY, "valid feedback")
+            if self.auto_enable:
+                self._set_state(_ACTIVE, "auto-enable")
+            state = self.state
+        if ((self._pmin is not None and x < self._pmin)
+                or (self._pmax is not None and x > self._pmax)
+                or (self._vmax is not None and abs(v) > self._vmax)):
+            if not self.faults & _F_LIMIT:
+                self._fault(_F_LIMIT, "position/velocity limit", position=x, velocity=v,
+                            position_min=self._pmin, position_max=self._pmax,
+                            velocity_max=self._vmax)
+            state = self.state
+        if state is _ACTIVE:
+            u, s = self._control(x - self.sp_position, v - self.sp_velocity)
+            U = self.U
+            if u > U:
+                u = U
+            elif u < -U:
+                u = -U
+            elif u != u:  # NaN: never on the wire
+                return self.on_internal_error(ValueError(f"law returned NaN at x={x!r} v={v!r}"),
+                                              now)
+            self.regime.update(s, u)
+            self.last_s = s
+            cmd = _ForceCommand(u, frame.counter, False, False, self._cmd_ctr.next())
+        else:
+            u = 0.0
+            cmd = _ForceCommand(0.0, frame.counter, True, state is _FAULT, self._cmd_ctr.next())
+            self.safe_commands += 1
+        self.last_force = u
+        out = _encode(cmd, self.node_id)
+        self._answer = out
+        self._answer_rx = msg.timestamp
+        self.cycles += 1
+        self.commands += 1
+        return [out]
+
+    def _on_setpoint(self, frame: Any, now: float) -> list[can.Message]:
+        p = frame.position
+        v = frame.velocity
+        bad = None
+        if self._pmin is not None and p < self._pmin:
+            bad = f"position {p:g} below limits.position_min {self._pmin:g}"
+        elif self._pmax is not None and p > self._pmax:
+            bad = f"position {p:g} above limits.position_max {self._pmax:g}"
+        elif self._vmax is not None and abs(v) > self._vmax:
+            bad = f"|velocity| {abs(v):g} above limits.velocity_max {self._vmax:g}"
+        if bad is not None:
+            self.setpoint_rejected += 1
+            olog.event(self.log, "setpoint_rejected", level="warning", reason=bad,
+                       kept_position=self.sp_position, kept_velocity=self.sp_velocity)
+            return []
+        changed = p != self.sp_position or v != self.sp_velocity
+        self.sp_position = p
+        self.sp_velocity = v
+        if changed:
+            self.regime.reset()  # a new reaching phase begins
+            # A streamed trajectory must not flood the journal: at most one line per second.
+            if now - self._sp_log_at >= SETPOINT_LOG_INTERVAL_S:
+                olog.event(self.log, "setpoint", position=p, velocity=v,
+                           changes_not_logged=self._sp_log_skipped)
+                self._sp_log_at = now
+                self._sp_log_skipped = 0
+            else:
+                self._sp_log_skipped += 1
+        return []
+
+    def _on_control(self, frame: Any, now: float) -> list[can.Message]:
+        if not int(frame.target) & Target.CONTROLLER:
+            return []
+        cmd = frame.command
+        state = self.state
+        if cmd == ControlCmd.ENABLE:
+            if state == State.READY:
+                self._set_state(State.ACTIVE, "ENABLE")
+            elif state != State.ACTIVE:
+                olog.event(self.log, "enable_refused", level="warning", state=state.name,
+                           faults=fault_names(self.faults),
+                           reason="clear the fault first" if state == State.FAULT
+                           else "no valid feedback yet")
+        elif cmd == ControlCmd.DISABLE:
+            if state == State.ACTIVE:
+                self._set_state(State.READY, "DISABLE")
+                return [self._safe_command()]
+        elif cmd == ControlCmd.CLEAR_FAULT:
+            if state == State.FAULT:
+                return self._clear_fault()
+        elif cmd == ControlCmd.STOP:
+            if not self.stop_requested:
+                self.faults |= Fault.STOP
+                self.revision += 1
+            self.request_stop("STOP command")
+        return []
+
+    def _clear_fault(self) -> list[can.Message]:
+        """CLEAR_FAULT: refused while a cause persists (out of limits, bus still failing)."""
+        persisting = []
+        x, v = self.last_position, self.last_velocity
+        if ((self._pmin is not None and x < self._pmin)
+                or (self._pmax is not None and x > self._pmax)
+                or (self._vmax is not None and abs(v) > self._vmax)):
+            persisting.append(f"LIMIT (position={x:g} velocity={v:g})")
+        if self.bus_failing:
+            persisting.append("BUS_OFF (bus still failing)")
+        if self.controller_bus_off:
+            persisting.append("BUS_OFF (CAN controller bus-off, no restart seen)")
+        if persisting:
+            olog.event(self.log, "clear_refused", level="warning",
+                       faults=fault_names(self.faults), persisting=persisting)
+            return []
+        old = self.faults
+        self.faults = 0
+        self._win[:] = bytes(len(self._win))
+        self._win_ones = 0
+        olog.event(self.log, "fault_cleared", faults=fault_names(old))
+        if self._fb_lost or self._fb_last is None:
+            self._set_state(State.INIT, "fault cleared, waiting for feedback")
+        else:
+            self._set_state(State.READY, "fault cleared")
+            if self.auto_enable:
+                self._set_state(State.ACTIVE, "auto-enable")
+        return []
+
+    def _on_rejected(self, now: float) -> list[can.Message]:
+        self._window_push(1)
+        if self._win_ones >= self._reject_max and not self.faults & Fault.REJECT_RATE:
+            v = self.validator
+            last = v.last_reason
+            self._fault(Fault.REJECT_RATE, "too many rejected frames",
+                        rejected=self._win_ones, window=len(self._win), max=self._reject_max,
+                        last_reason=getattr(last, "name", last), last_detail=v.last_detail)
+            return [self._safe_command()]
+        return []
+
+    def _on_error_frame(self, msg: can.Message, now: float) -> list[can.Message]:
+        self.error_frames += 1
+        cls = msg.arbitration_id
+        data = bytes(msg.data)
+        if cls & CAN_ERR_RESTARTED or (cls == CAN_ERR_CRTL and len(data) > 1
+                                       and data[1] == CAN_ERR_CRTL_ACTIVE):
+            self.controller_bus_off = False
+            olog.event(self.log, "bus_restarted", error_class=f"0x{cls:03x}")
+            return []
+        if cls & CAN_ERR_BUSOFF:
+            self.controller_bus_off = True
+            if self.faults & Fault.BUS_OFF:
+                return []
+            self._fault(Fault.BUS_OFF, "controller bus-off (error frame)",
+                        error_class=f"0x{cls:03x}")
+            return [self._safe_command()]
+        if not self.cfg.watchdog.bus_error_fault:
+            if self.error_frames == 1:
+                olog.event(self.log, "bus_error_ignored", level="warning",
+                           error_class=f"0x{cls:03x}", data=data.hex(),
+                           why="watchdog.bus_error_fault is false")
+            return []
+        if self.faults & Fault.BUS_ERROR:
+            return []
+        self._fault(Fault.BUS_ERROR, "error frame", error_class=f"0x{cls:03x}", data=data.hex())
+        return [self._safe_command()]
+
+    # ------------------------------------------------------------------ helpers
+    def _window_push(self, bit: int) -> None:
+        i = self._win_i
+        self._win_ones += bit - self._win[i]
+        self._win[i] = bit
+        i += 1
+        self._win_i = 0 if i == len(self._win) else i
+
+    def _set_state(self, new: State, reason: str) -> None:
+        old = self.state
+        if new == old:
+            return
+        self.state = new
+        self.revision += 1
+        if new == State.ACTIVE:
+            self.regime.reset()  # classify this activation only
+        olog.event(self.log, "state", old=old.name, new=new.name, reason=reason)
+
+    def _fault(self, bit: int, cause: str, **detail: Any) -> None:
+        """Latch *bit*, log it once, go to FAULT. The caller sends the safe command."""
+        new = bit & ~self.faults
+        self.faults |= bit
+        if new:
+            self.revision += 1
+            olog.event(self.log, "fault", level="warning", cause=Fault(bit).name,
+                       what=cause, state=self.state.name, faults=fault_names(self.faults),
+                       **detail)
+        if self.state not in (State.FAULT, State.STOPPED):
+            self._set_state(State.FAULT, Fault(bit).name)
+
+    def _safe_command(self) -> can.Message:
+        self.commands += 1
+        self.safe_commands += 1
+        self.last_force = 0.0
+        return codec.encode(codec.ForceCommand(
+            force=0.0, answers=self.last_answered, safe=True,
+            fault=self.state == State.FAULT or bool(self.faults & ~Fault.STOP),
+            counter=self._cmd_ctr.next()), self.node_id)
+
+    def _regime_name(self) -> str:
+        r = self.regime.regime
+        return getattr(r, "name", str(r))
+
+    def _status_frame(self) -> can.Message:
+        self.status_frames += 1
+        return codec.encode(codec.ControllerStatus(
+            state=int(self.state), faults=int(self.faults), regime=int(self.regime.regime),
+            safe=self.state != State.ACTIVE, rejected_total=self.validator.total_rejected,
+            latency_us=int(self.last_latency_us), counter=self._status_ctr.next()), self.node_id)
+
+    def _rejects_frame(self) -> can.Message:
+        reason = self._reasons[self._reason_i]
+        self._reason_i = (self._reason_i + 1) % len(self._reasons)
+        return codec.encode(codec.ControllerRejects(
+            reason=int(reason), count=self.validator.counts[reason],
+            counter=self._rejects_ctr.next()), self.node_id)
+
+
+# ====================================================================== the RT loop
+class LoopHooks:
+    """Test seams for :func:`run` (all optional). ``on_frame`` runs in the loop thread before the
+    core sees a frame -- a slow hook *is* a stalled loop, which must stop the watchdog pings."""
+
+    def __init__(self, on_frame: Callable[[can.Message], None] | None = None,
+                 on_iteration: Callable[[], None] | None = None) -> None:
+        self.on_frame = on_frame
+        self.on_iteration = on_iteration
+
+
+def _is_dead_bus_error(exc: BaseException) -> bool:
+    """Errors after which the backend will not work again without reopening it."""
+    import errno as _errno
+    code = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
+    cause = exc.__cause__
+    if code is None and isinstance(cause, OSError):
+        code = cause.errno
+    if code in (_errno.EBADF, _errno.ENODEV, _errno.ENXIO):
+        return True
+    return "closed" in str(exc).lower()
+
+
+def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
+        duration: float | None = None, stop: threading.Event | None = None,
+        reopen: Callable[[], can.BusABC] | None = None,
+        clock: Callable[[], float] = time.monotonic, wall: Callable[[], float] = time.time,
+        hooks: LoopHooks | None = None, log: Any = None) -> int:
+    """Run the controller loop on *bus* until *stop* is set, STOP arrives or *duration* ends.
+
+    Returns 0. Never raises on bus errors: a failing send/recv latches FAULT(BUS_OFF), the loop
+    keeps going and, when the backend is gone, reopens it via *reopen* with backoff. On exit:
+    STOPPING=1, final status + safe command (last frame on the bus), drained, bus shut down.
+    """
+    log = log if log is not None else _log
+    stop = stop if stop is not None else threading.Event()
+    on_frame = hooks.on_frame if hooks is not None else None
+    on_iter = hooks.on_iteration if hooks is not None else None
+    wd = None
+    if notifier is not None and getattr(notifier, "enabled", False):
+        wd = getattr(notifier, "watchdog_interval_s", None)
+    recv = bus.recv
+    send = bus.send
+    now = clock()
+    core.start(now)
+    end = now + duration if duration is not None else math.inf
+    next_ping = now
+    revision = core.revision
+    backoff_i = 0
+
+    def transmit(msgs: Sequence[can.Message], now: float) -> None:
+        nonlocal dead
+        for m in msgs:
+            try:
+                send(m)
+            except (can.CanError, OSError, ValueError) as exc:
+                core.on_send_error(m, exc, now)
+                if _is_dead_bus_error(exc) or (core.consecutive_send_failures
+                                               >= SEND_FAILURES_BEFORE_REOPEN):
+                    dead = True
+            else:
+                core.on_sent(m, wall())
+
+    dead = False
+    if notifier is not None:
+        notifier.ready(core.status_line())
+    olog.event(log, "running", bus=describe(bus), node_id=core.node_id,
+               period_ms=core.period * 1e3, timeout_ms=round(core.timeout * 1e3, 3),
+               auto_enable=core.auto_enable,
+               watchdog_interval_s=wd, notify=bool(notifier is not None
+                                                    and getattr(notifier, "enabled", False)))
+    try:
+        while True:
+            if stop.is_set():
+                core.request_stop("signal")
+            if core.stop_requested or now >= end:
+                if now >= end and not core.stop_requested:
+                    core.request_stop("duration elapsed")
+                break
+            if dead:
+                bus, dead, backoff_i = _recover(bus, core, reopen, backoff_i, stop, notifier, wd,
+                                                clock, log)
+                recv = bus.recv
+                send = bus.send
+                now = clock()
+                next_ping = now
+                continue
+            deadline = core.next_deadline()
+            if next_ping < deadline and wd is not None:
+                deadline = next_ping
+            if end < deadline:
+                deadline = end
+            timeout = deadline - now
+            if timeout > MAX_RECV_TIMEOUT_S:
+                timeout = MAX_RECV_TIMEOUT_S
+            elif timeout < 0.0:
+                timeout = 0.0
+            try:
+                msg = recv(timeout)
+            except Exception as exc:  # any receive failure is a bus failure, never a crash
+                now = clock()
+                core.on_bus_down(exc, now)
+                dead = True
+                continue
+            now = clock()
+            backoff_i = 0
+            try:
+                if msg is not None:
+                    if on_frame is not None:
+                        on_frame(msg)
+                        now = clock()
+                    out = core.on_message(msg, now)
+                    if out:
+                        transmit(out, now)
+                if now >= core.next_deadline():
+                    out = core.on_timer(now)
+                    if out:
+                        transmit(out, now)
+            except Exception as exc:  # a bug must not leave the axis driven
+                transmit(core.on_internal_error(exc, now), now)
+            if wd is not None and now >= next_ping and core.healthy:
+                notifier.watchdog()
+                next_ping = now + wd
+            if core.revision != revision:
+                revision = core.revision
+                if notifier is not None:
+                    notifier.status(core.status_line())
+            if on_iter is not None:
+                on_iter()
+    except KeyboardInterrupt:  # run() used without install_signal_handlers()
+        core.request_stop("KeyboardInterrupt")
+    # -------------------------------------------------------------- shutdown
+    if notifier is not None:
+        notifier.stopping(f"stopping: {core.stop_reason}")
+    final = core.shutdown()
+    confirmed = send_final(bus, final)  # tried even on a failing bus; never raises
+    olog.event(log, "stopped", reason=core.stop_reason, safe_command_confirmed=confirmed,
+               faults=fault_names(core.faults))
+    try:
+        bus.shutdown()
+    except Exception as exc:
+        olog.event(log, "bus_shutdown_failed", level="warning", error=repr(exc))
+    return 0
+
+
+def _recover(bus: can.BusABC, core: ControllerCore, reopen: Callable[[], can.BusABC] | None,
+             backoff_i: int, stop: threading.Event, notifier: Any, wd: float | None,
+             clock: Callable[[], float], log: Any) -> tuple[can.BusABC, bool, int]:
+    """Wait one backoff step (pinging: the loop is alive), then reopen the bus if we can."""
+    delay = REOPEN_BACKOFF_S[min(backoff_i, len(REOPEN_BACKOFF_S) - 1)]
+    t_end = clock() + delay
+    while not stop.is_set() and not core.stop_requested:
+        left = t_end - clock()
+        if left <= 0:
+            break
+        if wd is not None and core.healthy:
+            notifier.watchdog()
+        time.sleep(min(left, wd if wd is not None else left, MAX_RECV_TIMEOUT_S))
+    if stop.is_set() or core.stop_requested:
+        return bus, True, backoff_i
+    if reopen is None:
+        return bus, False, backoff_i + 1      # retry the same bus (transient error)
+    try:
+        bus.shutdown()
+    except Exception:
+        pass
+    try:
+        new = reopen()
+    except Exception as exc:
+        olog.event(log, "bus_reopen_failed", level="warning", error=str(exc), retry_in_s=delay)
+        return bus, True, backoff_i + 1
+    core.on_bus_reopened(describe(new))
+    return new, False, 0
+
+
+# ====================================================================== CLI
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="OTSM controller daemon: Encoder frames in, bounded ForceCommand out.")
+    p.add_argument("--config", required=True, metavar="FILE", help="controller YAML file")
+    p.add_argument("--channel", help="CAN channel (over $CAN_CHANNEL and bus.channel)")
+    p.add_argument("--interface", help="python-can interface, e.g. socketcan, virtual")
+    p.add_argument("--auto-enable", action="store_true",
+                   help="go ACTIVE on the first valid feedback and after a cleared fault")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set law.alpha=0.5 (repeatable)")
+    p.add_argument("--log-level", default=os.environ.get("OTSM_LOG_LEVEL", "info"),
+                   help="debug, info, warning, error (default: info)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stop cleanly after S seconds (benches, tests)")
+    p.add_argument("--no-rt", action="store_true",
+                   help="skip the real-time setup (SCHED_FIFO, mlockall, affinity, gc policy)")
+    return p
+
+
+def install_signal_handlers(stop: threading.Event) -> Callable[[], None]:
+    """SIGTERM/SIGINT set *stop* (the loop then sends the safe command). Returns an undo."""
+    previous = {}
+
+    def handler(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        previous[sig] = signal.signal(sig, handler)
+
+    def restore() -> None:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+    return restore
+
+
+def _error(text: str) -> int:
+    print(f"{PROG}: error: {text}", file=sys.stderr)
+    return 2
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``otsm-controller``. 0 = clean stop, 2 = bad config or bus cannot open."""
+    args = build_parser().parse_args(argv)
+    try:
+        olog.configure(args.log_level)
+    except ValueError as exc:
+        return _error(f"--log-level: {exc}")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        return _error(f"--duration: must be a positive number of seconds, got {args.duration}")
+    # Config first: a bad file must exit before anything touches the bus.
+    try:
+        cfg = load_controller_config(args.config, args.set)
+    except ConfigError as exc:
+        return _error(str(exc))
+    from otsm_rt import rt, sdnotify
+
+    notifier = sdnotify.Notifier(unset_environment=True)
+    spec = resolve_bus(cfg.bus, args.interface, args.channel)
+    try:
+        bus = open_bus(cfg.bus, args.interface, args.channel, node_id=cfg.node_id)
+    except BusOpenError as exc:
+        return _error(str(exc))
+    olog.event(_log, "bus_open", bus=describe(bus), interface=spec.interface,
+               channel=spec.channel, source=spec.source, config=cfg.source or args.config)
+    if args.no_rt:
+        olog.event(_log, "realtime", skipped="--no-rt")
+    else:
+        rt.setup_realtime(cfg.realtime, _log)  # logs event=realtime with what it got
+    if notifier.enabled:
+        addr = notifier.address
+        if isinstance(addr, bytes):
+            addr = "@" + addr[1:].decode(errors="replace")
+        olog.event(_log, "sd_notify", socket=addr,
+                   watchdog_interval_s=notifier.watchdog_interval_s,
+                   watchdog=notifier.watchdog_reason or "on")
+    stop = threading.Event()
+    restore = install_signal_handlers(stop)
+    core = ControllerCore(cfg, auto_enable=args.auto_enable, log=_log)
+
+    def reopen() -> can.BusABC:
+        return open_bus(cfg.bus, args.interface, args.channel, node_id=cfg.node_id)
+
+    cpu0 = time.process_time()
+    t0 = time.monotonic()
+    try:
+        with rt.GcGuard(cfg.realtime.gc if not args.no_rt else "off"):
+            rc = run(bus, core, notifier, duration=args.duration, stop=stop, reopen=reopen)
+    finally:
+        restore()
+    wall_s = time.monotonic() - t0
+    cpu_s = time.process_time() - cpu0
+    st = core.stats()
+    lat = st.pop("latency_us")
+    olog.event(_log, "stats", cycles=st["cycles"], commands=st["commands"],
+               safe_commands=st["safe_commands"], rejected=st["rejected_total"],
+               rejected_by_reason=",".join(f"{k}:{v}" for k, v in
+                                           st["rejected_by_reason"].items()) or "none",
+               lost_frames=st["lost_frames"], error_frames=st["error_frames"],
+               send_failures=st["send_failures"], faults=st["faults"],
+               latency_p50_us=_r(lat["p50"]), latency_p99_us=_r(lat["p99"]),
+               latency_p999_us=_r(lat["p999"]), latency_max_us=_r(lat["max_all"]),
+               cpu_percent=round(100.0 * cpu_s / wall_s, 2) if wall_s > 0 else None,
+               wall_s=round(wall_s, 3))
+    notifier.close()
+    return rc
+
+
+def _r(x: float | None) -> float | None:
+    return None if x is None else round(x, 1)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
