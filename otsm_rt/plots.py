@@ -1,0 +1,213 @@
+"""Figures in the style of the paper (phase portraits with the switching curve, time series).
+
+matplotlib is imported inside the functions only (the daemon never imports this module), and
+only its object-oriented API is used (``Figure`` + Agg canvas): no pyplot, no global backend
+switch, safe in a headless CI job.
+"""
+
+from __future__ import annotations
+
+import math
+import textwrap
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["plot_alpha_phase", "plot_scenario", "plot_sweep"]
+
+_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
+
+
+def _figure(w: float, h: float) -> Any:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _curve(ax: Any, law: Any, x2_lim: float, **kw: Any) -> None:
+    x2 = np.linspace(-x2_lim, x2_lim, 801)
+    ax.plot(law.curve_x1(x2), x2, **kw)
+
+
+def _pad(lo: float, hi: float, frac: float = 0.08) -> tuple[float, float]:
+    span = hi - lo
+    if not span > 0.0:
+        span = max(abs(hi), 1e-9)
+    return lo - frac * span, hi + frac * span
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(p)
+    return p
+
+
+def plot_alpha_phase(results: Sequence[Any], laws: Sequence[Any], path: str | Path) -> Path:
+    """Fig. 2 of the paper: trajectories from the same start for several alpha, each with its
+    switching curve s = 0 (dashed, same colour)."""
+    fig = _figure(7.0, 5.0)
+    ax = fig.add_subplot()
+    x1_all = np.concatenate([r.x1 for r in results])
+    x2_all = np.concatenate([r.x2 for r in results])
+    vmax = float(np.nanmax(np.abs(x2_all))) * 1.15
+    for i, (r, law) in enumerate(zip(results, laws, strict=True)):
+        col = _COLORS[i % len(_COLORS)]
+        label = f"alpha = {r.alpha:g}" if r.alpha is not None else r.law
+        _curve(ax, law, vmax, color=col, lw=0.9, ls="--")
+        ax.plot(r.x1, r.x2, color=col, lw=1.6, label=label)
+    ax.plot([results[0].x1[0]], [results[0].x2[0]], "ko", ms=4)
+    ax.plot([0.0], [0.0], "k+", ms=10)
+    ax.set_xlim(*_pad(float(np.nanmin(x1_all)), float(np.nanmax(x1_all))))
+    ax.set_ylim(-vmax, vmax)
+    ax.axhline(0.0, color="0.6", lw=0.5)
+    ax.axvline(0.0, color="0.6", lw=0.5)
+    ax.set_xlabel("$x_1$ (position error)")
+    ax.set_ylabel("$x_2$ (velocity)")
+    r0 = results[0]
+    ax.set_title(
+        "OTSM trajectories and their switching curves s = 0 (dashed)\n"
+        f"m = {r0.mass:g}, U = {r0.force_bound:g}, dt = {r0.dt * 1e3:g} ms, no perturbation",
+        fontsize=10,
+    )
+    ax.legend(loc="upper right")
+    ax.grid(True, lw=0.3)
+    return _save(fig, path)
+
+
+def _zoom_limits(r: Any) -> tuple[float, float, float, float]:
+    """Limits of the zoom: the last 30 % of the run (the residual limit cycle)."""
+    k0 = min(int(0.7 * len(r.t)), len(r.t) - 2)
+    x1 = r.x1[k0:]
+    x2 = r.x2[k0:]
+    a = float(np.nanmax(np.abs(x1))) if x1.size else 1e-6
+    b = float(np.nanmax(np.abs(x2))) if x2.size else 1e-6
+    a = max(a, 1e-12) * 1.3
+    b = max(b, 1e-12) * 1.3
+    return -a, a, -b, b
+
+
+def plot_scenario(
+    r: Any, law: Any, path: str | Path, *, settle_index: int | None = None, title: str = ""
+) -> Path:
+    """Figs. 3-5 of the paper for one run: (a) phase portrait with the switching curve and a
+    zoom on the origin, (b) x1, 0.1*x2 and xi over time, (c) the control u."""
+    fig = _figure(7.5, 9.5)
+    gs = fig.add_gridspec(3, 1, height_ratios=(1.25, 1.0, 0.45))
+    ax = fig.add_subplot(gs[0])
+    vmax = float(np.nanmax(np.abs(r.x2))) * 1.15 or 1.0
+    _curve(ax, law, vmax, color="0.35", lw=0.9, ls="--", label="switching curve s = 0")
+    ax.plot(r.x1, r.x2, color=_COLORS[0], lw=1.3, label="trajectory")
+    ax.plot([r.x1[0]], [r.x2[0]], "ko", ms=4)
+    ax.set_ylim(-vmax, vmax)
+    ax.set_xlim(*_pad(float(np.nanmin(r.x1)), float(max(np.nanmax(r.x1), 0.0))))
+    ax.axhline(0.0, color="0.6", lw=0.5)
+    ax.axvline(0.0, color="0.6", lw=0.5)
+    ax.set_xlabel("$x_1$")
+    ax.set_ylabel("$x_2$")
+    head = f"(a) phase portrait, scenario {r.scenario!r}"
+    ax.set_title("\n".join([head, *textwrap.wrap(title, 90)]) if title else head, fontsize=10)
+    ax.grid(True, lw=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    # zoom on the origin (lower left: the quadrant the curve does not cross)
+    z1a, z1b, z2a, z2b = _zoom_limits(r)
+    ins = ax.inset_axes((0.06, 0.06, 0.38, 0.38))
+    k0 = settle_index if settle_index is not None else 0
+    k0 = max(0, k0 - 50)
+    _curve(ins, law, max(abs(z2a), abs(z2b)) * 1.2, color="0.35", lw=0.8, ls="--")
+    ins.plot(r.x1[k0:], r.x2[k0:], color=_COLORS[0], lw=0.7, marker=".", ms=2)
+    ins.set_xlim(z1a, z1b)
+    ins.set_ylim(z2a, z2b)
+    ins.axhline(0.0, color="0.6", lw=0.4)
+    ins.axvline(0.0, color="0.6", lw=0.4)
+    ins.tick_params(labelsize=6)
+    ins.ticklabel_format(style="sci", scilimits=(-2, 2))
+    ins.xaxis.get_offset_text().set_fontsize(6)
+    ins.yaxis.get_offset_text().set_fontsize(6)
+    ins.set_title("zoom on the origin (last 30 % of the run)", fontsize=7, loc="right")
+    ins.grid(True, lw=0.2)
+
+    ax2 = fig.add_subplot(gs[1])
+    ax2.plot(r.t, r.x1, color=_COLORS[0], lw=1.3, label="$x_1$")
+    ax2.plot(r.t, 0.1 * r.x2, color=_COLORS[1], lw=1.0, label=r"$0.1\,x_2$")
+    ax2.plot(r.t, r.xi, color=_COLORS[2], lw=0.9, alpha=0.85, label=r"$\xi$")
+    ax2.axhline(0.0, color="0.6", lw=0.5)
+    ax2.set_ylabel("state, perturbation")
+    ax2.set_title(r"(b) $x_1$, down-scaled $x_2$ and perturbation $\xi$")
+    ax2.legend(loc="lower right", fontsize=8, ncol=3)
+    ax2.grid(True, lw=0.3)
+    ax3 = fig.add_subplot(gs[2], sharex=ax2)
+    ax3.step(r.t, r.u, where="post", color="0.2", lw=0.6)
+    u_max = float(np.nanmax(np.abs(r.u))) or 1.0
+    ax3.set_ylim(-1.25 * u_max, 1.25 * u_max)
+    ax3.set_ylabel("u")
+    ax3.set_xlabel("t (s)")
+    ax3.set_title("(c) control u = -U sign(s)")
+    ax3.grid(True, lw=0.3)
+    if settle_index is not None:
+        ts = float(r.t[min(settle_index, len(r.t) - 1)])
+        for a in (ax2, ax3):
+            a.axvline(ts, color="0.4", lw=0.8, ls=":")
+        ax2.annotate(f"settled {ts:.3f} s", (ts, 0.0), xytext=(4, 8),
+                     textcoords="offset points", fontsize=7, color="0.3")
+    return _save(fig, path)
+
+
+def plot_sweep(
+    values: np.ndarray,
+    name: str,
+    rows: Sequence[dict[str, Any]],
+    path: str | Path,
+    trajectories: Sequence[tuple[float, np.ndarray, np.ndarray]] = (),
+) -> Path:
+    """A sweep: settling time relative to the time-optimal bound (when defined) and switches
+    against the swept value; plus phase portraits of (a subset of) the trajectories."""
+    fig = _figure(7.5, 8.5 if trajectories else 5.0)
+    n_rows = 2 if trajectories else 1
+    gs = fig.add_gridspec(n_rows, 1)
+    ax = fig.add_subplot(gs[0])
+    settle = np.array([np.nan if r["settling_time_s"] is None else r["settling_time_s"]
+                       for r in rows])
+    t_opt = np.array([np.nan if r["time_optimal_s"] is None else r["time_optimal_s"]
+                      for r in rows])
+    ax.plot(values, settle, "o-", ms=3, color=_COLORS[0], label="settling time")
+    if np.any(np.isfinite(t_opt)):
+        ax.plot(values, t_opt, "--", color="0.3", label=r"time-optimal $2\sqrt{m|x_1(0)|/U}$")
+    ax.set_xlabel(name)
+    ax.set_ylabel("t (s)")
+    ax.grid(True, lw=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    axr = ax.twinx()
+    axr.plot(values, [r["switches"] for r in rows], "s:", ms=2, color=_COLORS[1], lw=0.8)
+    axr.set_ylabel("switches of u", color=_COLORS[1])
+    ax.set_title(f"sweep over {name}: settling time (tol) and switching")
+    if trajectories:
+        from matplotlib import colormaps
+
+        cmap = colormaps["viridis"]
+        axp = fig.add_subplot(gs[1])
+        k = max(len(trajectories) - 1, 1)
+        for i, (val, x1, x2) in enumerate(trajectories):
+            axp.plot(x1, x2, lw=0.9, color=cmap(0.9 * i / k),
+                     label=f"{name} = {val:g}" if len(trajectories) <= 8 else None)
+        axp.axhline(0.0, color="0.6", lw=0.5)
+        axp.axvline(0.0, color="0.6", lw=0.5)
+        axp.set_xlabel("$x_1$")
+        axp.set_ylabel("$x_2$")
+        axp.set_title("phase portraits")
+        axp.grid(True, lw=0.3)
+        if len(trajectories) <= 8:
+            axp.legend(fontsize=7, loc="upper right")
+    return _save(fig, path)
+
+
+def settle_index_of(settling_time_s: float | None, dt: float) -> int | None:
+    """Sample index of a settling time (None stays None)."""
+    if settling_time_s is None or not math.isfinite(settling_time_s):
+        return None
+    return int(round(settling_time_s / dt))
