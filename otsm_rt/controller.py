@@ -120,6 +120,7 @@ class ControllerCore:
         self._vmax = lim.velocity_max
         self.sp_position = float(cfg.setpoint.position)
         self.sp_velocity = float(cfg.setpoint.velocity)
+        self._sp_t0: float | None = None  # start of a velocity ramp (first ACTIVE cycle)
         # lifecycle
         self.state = State.INIT
         self.faults = 0
@@ -359,7 +360,14 @@ class ControllerCore:
                             velocity_max=self._vmax)
             state = self.state
         if state is _ACTIVE:
-            u, s = self._control(x - self.sp_position, v - self.sp_velocity)
+            x_ref = self.sp_position
+            if self.sp_velocity != 0.0:
+                # A velocity set point is a ramp x_ref(t) = p + v*(t - t_set), as in otsm-sim:
+                # a constant x_ref with v_ref != 0 would ask for x1 -> 0 and x2 -> 0 at once.
+                if self._sp_t0 is None:
+                    self._sp_t0 = now
+                x_ref += self.sp_velocity * (now - self._sp_t0)
+            u, s = self._control(x - x_ref, v - self.sp_velocity)
             U = self.U
             if u > U:
                 u = U
@@ -401,6 +409,8 @@ class ControllerCore:
         changed = p != self.sp_position or v != self.sp_velocity
         self.sp_position = p
         self.sp_velocity = v
+        if changed:
+            self._sp_t0 = now
         if changed:
             self.regime.reset()  # a new reaching phase begins
             # A streamed trajectory must not flood the journal: at most one line per second.

@@ -427,6 +427,25 @@ def test_setpoint_frames_shift_the_state():
     assert one_command(rig.encoder(0.5, 0.0)).force == 0.0  # sign(0) = 0 on the surface
 
 
+def test_velocity_setpoint_is_a_ramp():
+    """v_ref != 0 means x_ref(t) = p + v_ref*(t - t_set) (as in otsm-sim): an axis moving with
+    the reference but behind it is pushed forward, one ahead of it is pulled back -- a
+    constant x_ref = p would get both of these wrong."""
+    rig = active_rig()
+    t_set = rig.t
+    rig.setpoint(0.0, 1.0)
+    for _ in range(100):  # keep feedback flowing (no feedback timeout)
+        rig.tick()
+        rig.encoder(rig.t - t_set, 1.0)
+    rig.tick()
+    ramp = rig.t - t_set  # where the reference is now
+    # x2 = v - v_ref = 0; x1 = x - x_ref < 0 although x > p: push forward.
+    assert one_command(rig.encoder(ramp - 0.05, 1.0)).force == U
+    rig.tick()
+    assert one_command(rig.encoder(rig.t - t_set + 0.05, 1.0)).force == -U
+    assert rig.core.state == State.ACTIVE
+
+
 def test_setpoint_outside_limits_is_refused():
     cfg = make_cfg(limits=LimitsConfig(position_min=-2.0, position_max=2.0, velocity_max=5.0))
     rig = active_rig(cfg=cfg)
