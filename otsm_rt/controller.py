@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -35,7 +34,7 @@ from typing import Any
 
 import can
 
-from otsm_rt import codec, laws, validate
+from otsm_rt import codec, laws, rt, validate
 from otsm_rt import log as olog
 from otsm_rt.bus import (
     CAN_ERR_BUSOFF,
@@ -771,21 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def install_signal_handlers(stop: threading.Event) -> Callable[[], None]:
-    """SIGTERM/SIGINT set *stop* (the loop then sends the safe command). Returns an undo."""
-    previous = {}
-
-    def handler(signum: int, _frame: Any) -> None:
-        stop.set()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        previous[sig] = signal.signal(sig, handler)
-
-    def restore() -> None:
-        for sig, h in previous.items():
-            signal.signal(sig, h)
-
-    return restore
+install_signal_handlers = rt.install_stop_handlers
 
 
 def _error(text: str) -> int:
@@ -807,7 +792,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = load_controller_config(args.config, args.set)
     except ConfigError as exc:
         return _error(str(exc))
-    from otsm_rt import rt, sdnotify
+    from otsm_rt import sdnotify
 
     notifier = sdnotify.Notifier(unset_environment=True)
     spec = resolve_bus(cfg.bus, args.interface, args.channel)

@@ -25,7 +25,9 @@ import gzip
 import logging
 import os
 import resource
-from collections.abc import Iterable
+import signal
+import threading
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -594,3 +596,22 @@ def _setup_sched(sys_: System, priority: Any, warn: Any) -> None:
     got, got_prio = _read_sched(sys_)
     if got != "SCHED_FIFO" or got_prio != priority:
         warn("sched", f"asked for SCHED_FIFO/{priority} but the thread runs {got}/{got_prio}")
+
+
+def install_stop_handlers(stop: threading.Event) -> Callable[[], None]:
+    """SIGTERM/SIGINT set *stop*, so the loop ends at its next iteration and sends its safe
+    frames itself (no work in signal context). Returns a function that restores the old
+    handlers. Shared by the controller and the emulator."""
+    previous = {}
+
+    def handler(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        previous[sig] = signal.signal(sig, handler)
+
+    def restore() -> None:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+    return restore

@@ -27,13 +27,13 @@ import argparse
 import dataclasses
 import math
 import os
-import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
+from otsm_rt import rt
 from otsm_rt.config import ConfigError, PlantConfig, load_plant_config, load_scenario
 
 PROG = "otsm-plant"
@@ -200,21 +200,7 @@ def build_config(args: argparse.Namespace) -> tuple[PlantConfig, str | None]:
 
 
 # ----------------------------------------------------------------------------------------------
-def install_signal_handlers(stop: threading.Event) -> Callable[[], None]:
-    """SIGTERM/SIGINT set *stop*; the loop ends at its next tick. Returns an undo function."""
-    previous = {}
-
-    def handler(signum: int, _frame: Any) -> None:
-        stop.set()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        previous[sig] = signal.signal(sig, handler)
-
-    def restore() -> None:
-        for sig, h in previous.items():
-            signal.signal(sig, h)
-
-    return restore
+install_signal_handlers = rt.install_stop_handlers
 
 
 def _error(text: str) -> int:
@@ -242,7 +228,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         return _error(str(exc))
 
-    from otsm_rt import rt, sdnotify
+    from otsm_rt import sdnotify
     from otsm_rt.bus import BusOpenError, describe, open_bus, resolve_bus, send_final
     from otsm_rt.clock import MonotonicClock, PeriodicScheduler
     from otsm_rt.codec import MsgType

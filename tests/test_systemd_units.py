@@ -20,10 +20,10 @@ from pathlib import Path
 
 import pytest
 import yaml
-from otsm_tools import install_units
 
 from otsm_rt import rt
 from otsm_rt.sdnotify import Notifier
+from otsm_tools import install_units
 
 REPO = Path(__file__).resolve().parent.parent
 UNITS = REPO / "systemd"

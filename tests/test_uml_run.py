@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+
 from otsm_tools import uml_run
 from otsm_tools.uml_run import GuestError, UmlUnavailable, run_guest, run_in_guest
 
