@@ -13,19 +13,24 @@ from pathlib import Path
 ENV_CONFIG_DIR = "OTSM_CONFIG_DIR"
 
 
-def config_dir() -> Path:
-    """Return the directory holding ``otsm.dbc``, ``controller.yaml``, ``scenarios/``...
+def shipped_dir(name: str, env_var: str) -> Path:
+    """Return a shipped data directory (``config``, ``systemd``...).
 
-    Order: ``$OTSM_CONFIG_DIR``, the checkout's ``config/`` (editable installs and tests),
-    then ``<prefix>/share/otsm-rt/config`` (wheel installs).
+    Order: ``$<env_var>``, the checkout's ``<name>/`` (editable installs and tests), then
+    ``<prefix>/share/otsm-rt/<name>`` (wheel installs, see pyproject's data-files).
     """
-    env = os.environ.get(ENV_CONFIG_DIR)
+    env = os.environ.get(env_var)
     if env:
         return Path(env)
-    checkout = Path(__file__).resolve().parent.parent / "config"
+    checkout = Path(__file__).resolve().parent.parent / name
     if checkout.is_dir():
         return checkout
-    return Path(sys.prefix) / "share" / "otsm-rt" / "config"
+    return Path(sys.prefix) / "share" / "otsm-rt" / name
+
+
+def config_dir() -> Path:
+    """The directory holding ``otsm.dbc``, ``controller.yaml``, ``scenarios/``..."""
+    return shipped_dir("config", ENV_CONFIG_DIR)
 
 
 def dbc_path() -> Path:

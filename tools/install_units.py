@@ -42,13 +42,9 @@ class InstallError(Exception):
 def units_dir() -> Path:
     """Where the shipped units are: ``$OTSM_SYSTEMD_DIR``, the checkout's ``systemd/``, or
     ``<prefix>/share/otsm-rt/systemd`` for a wheel install."""
-    env = os.environ.get(ENV_SYSTEMD_DIR)
-    if env:
-        return Path(env)
-    checkout = Path(__file__).resolve().parent.parent / "systemd"
-    if checkout.is_dir():
-        return checkout
-    return Path(sys.prefix) / "share" / "otsm-rt" / "systemd"
+    from otsm_rt import paths
+
+    return paths.shipped_dir("systemd", ENV_SYSTEMD_DIR)
 
 
 def _default_config_dir() -> Path:

@@ -11,8 +11,11 @@ import signal
 import socket
 import subprocess
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+
+_SUN_PATH_MAX = 108  # sizeof(sockaddr_un.sun_path), the NUL included
 
 
 @dataclass
@@ -35,21 +38,25 @@ class Child:
         return self.run_dir / f"{self.name}.log"
 
     def start(self) -> None:
-        sock_path = self.run_dir / f"{self.name}.notify"
-        if sock_path.exists():
-            sock_path.unlink()
-        self.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.notify.bind(str(sock_path))
-        self.notify.setblocking(False)
+        """Bind the notify socket, then start the child in its own session (so a Ctrl-C at the
+        terminal reaches only the bench, which then stops the children in order)."""
+        self.notify, address = _notify_socket(self.run_dir.resolve() / f"{self.name}.notify",
+                                              self.name)
         env = dict(os.environ)
+        for key in ("WATCHDOG_USEC", "WATCHDOG_PID"):  # the bench's own systemd context
+            env.pop(key, None)
         env.update(self.env)
-        env["NOTIFY_SOCKET"] = str(sock_path)
+        env["NOTIFY_SOCKET"] = address
         env.setdefault("PYTHONUNBUFFERED", "1")
-        log = open(self.log_path, "wb")  # noqa: SIM115 - lives as long as the child
-        self.proc = subprocess.Popen(
-            self.argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
-        )
-        log.close()
+        try:
+            with open(self.log_path, "wb") as log:
+                self.proc = subprocess.Popen(
+                    self.argv, stdout=log, stderr=subprocess.STDOUT, env=env,
+                    start_new_session=True
+                )
+        except OSError:
+            self._close_notify()
+            raise
 
     def poll_notify(self) -> None:
         """Drain the notify socket: READY=1 and STATUS= lines."""
@@ -83,10 +90,20 @@ class Child:
                 self.proc.wait()
         self.returncode = self.proc.returncode
         self.poll_notify()
-        if self.notify is not None:
-            self.notify.close()
-            self.notify = None
+        self._close_notify()
         return self.returncode
+
+    def _close_notify(self) -> None:
+        if self.notify is None:
+            return
+        name = self.notify.getsockname()
+        self.notify.close()
+        self.notify = None
+        if isinstance(name, str) and name:  # a path (abstract names vanish with the socket)
+            try:
+                os.unlink(name)
+            except OSError:
+                pass
 
     def log_tail(self, lines: int = 20) -> str:
         try:
@@ -94,6 +111,29 @@ class Child:
         except OSError:
             return ""
         return "\n".join(text[-lines:])
+
+
+def _notify_socket(path: Path, name: str) -> tuple[socket.socket, str]:
+    """A non-blocking datagram socket for sd_notify and its ``NOTIFY_SOCKET`` value.
+
+    In the run directory when the path fits in ``sun_path`` (107 bytes); a deep run directory
+    (pytest's tmp dirs, long ``--out``) gets an abstract ``@name`` instead of a bind error.
+    """
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        if len(os.fsencode(path)) < _SUN_PATH_MAX:
+            if path.exists() or path.is_symlink():
+                path.unlink()
+            sock.bind(str(path))
+            address = str(path)
+        else:
+            address = f"@otsm-bench-{os.getpid()}-{uuid.uuid4().hex[:12]}-{name}"
+            sock.bind("\0" + address[1:])
+        sock.setblocking(False)
+    except OSError:
+        sock.close()
+        raise
+    return sock, address
 
 
 def wait_ready(children: list[Child], timeout: float) -> Child | None:
