@@ -67,7 +67,7 @@ REGIME_WINDOW_S = 0.2           # RegimeTracker window (samples = this / period)
 MAX_RECV_TIMEOUT_S = 0.1        # upper bound on one bus.recv: stop/signal latency
 REOPEN_BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0)
 SEND_FAILURES_BEFORE_REOPEN = 200   # consecutive failed sends that mean "the backend is gone"
-SETPOINT_LOG_INTERVAL_S = 1.0
+SETPOINT_LOG_INTERVAL_S = 1.0  # also the drive-status log interval
 
 _log = olog.get_logger("otsm.controller")
 
@@ -169,6 +169,8 @@ class ControllerCore:
         self.internal_errors = 0
         self._sp_log_at = -math.inf
         self._sp_log_skipped = 0
+        self._ds_log_at = -math.inf
+        self._ds_log_skipped = 0
 
     # ------------------------------------------------------------------ public API
     def start(self, now: float) -> None:
@@ -337,8 +339,16 @@ class ControllerCore:
         self.last_velocity = v
         self._fb_last = now
         if frame.status != self.drive_status:
-            olog.event(self.log, "drive_status", level="warning" if frame.status else "info",
-                       old=self.drive_status, new=frame.status)
+            # A flapping drive bit (e.g. its command timeout on a stalled bus) must not turn the
+            # per-frame path into a logging loop: at most one line per second, with a count.
+            if now - self._ds_log_at >= SETPOINT_LOG_INTERVAL_S:
+                olog.event(self.log, "drive_status", level="warning" if frame.status else "info",
+                           old=self.drive_status, new=frame.status,
+                           changes_not_logged=self._ds_log_skipped)
+                self._ds_log_at = now
+                self._ds_log_skipped = 0
+            else:
+                self._ds_log_skipped += 1
             self.drive_status = frame.status
         if self._fb_lost:
             self._fb_lost = False

@@ -607,13 +607,22 @@ def test_config_replace_keeps_core_consistent():
 
 
 def test_drive_status_changes_are_logged_not_faulted(caplog):
+    """Drive-status changes are logged (at most one line per second, with the number of
+    changes not logged), never faulted, and never change the command."""
     rig = active_rig()
     caplog.set_level("INFO", logger="otsm.controller")
-    for status in (0, 3, 3, 0):
+
+    def frame(status: int) -> list:
         rig.tick()
         msg = codec.encode(codec.Encoder(position=-0.5, velocity=0.0, status=status,
                                          counter=rig.enc_ctr.next()), rig.node)
-        assert one_command(rig.deliver(msg)).force == U
+        return rig.deliver(msg)
+
+    for status in (0, 3, 3, 0, 3, 0):  # a flapping bit within a few ms
+        assert one_command(frame(status)).force == U
+    rig.t += 1.0
+    assert one_command(frame(3)).force == U
     lines = [r.getMessage() for r in caplog.records if "event=drive_status" in r.getMessage()]
-    assert lines == ["event=drive_status old=0 new=3", "event=drive_status old=3 new=0"]
+    assert lines == ["event=drive_status old=0 new=3 changes_not_logged=0",
+                     "event=drive_status old=0 new=3 changes_not_logged=3"]
     assert rig.core.state == State.ACTIVE
