@@ -538,6 +538,13 @@ def render_init(
             f"ip link add dev {ch} type vcan && ip link set up {ch}"
             f" || fail {q('cannot bring up ' + ch + ' (ip link add type vcan)')}"
         )
+    # CAN frames are delivered in softirq context. With the controller and the plant at
+    # SCHED_FIFO 80 on the guest's one CPU, a normal-priority ksoftirqd would starve and frames
+    # would reach sockets late; give it FIFO 90, as on an RT target (see controller.yaml).
+    lines.append(
+        "for d in /proc/[0-9]*; do read -r c < $d/comm 2>/dev/null || continue; "
+        "case $c in ksoftirqd/*) chrt -f -p 90 ${d#/proc/} >/dev/null 2>&1;; esac; done"
+    )
     envs = " ".join(q(f"{k}={v}") for k, v in sorted(env.items()))
     argv = " ".join(q(a) for a in cmd)
     not_cwd = q(f"otsm-uml: cannot enter {cwd} in the guest")
