@@ -14,6 +14,12 @@ Where the bus comes from (``--bus``):
 - ``uml``: always in the guest;
 - ``virtual``: python-can's in-process ``virtual`` bus — the three run as threads of this
   process (python-can's virtual bus does not cross processes). For a quick look without vcan.
+  The watchdog timeouts are relaxed there unless ``--strict-timeouts`` (see bench_virtual).
+
+Exit status: 0 clean run that settled; 1 the run failed (a child died, a latched controller
+fault, no trace, not settled: the report says which); 2 bad command line, scenario or child
+argument (refused before anything starts); 130/143 interrupted by SIGINT/SIGTERM (the children
+are stopped in order first); 124 when the UML guest timed out.
 """
 
 from __future__ import annotations
@@ -22,8 +28,9 @@ import argparse
 import json
 import math
 import os
-import shlex
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -33,20 +40,70 @@ from otsm_tools.procs import Child, wait_ready
 EXIT_OK = 0
 EXIT_RUN_FAILED = 1
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+
+#: The two watchdog keys ``--bus virtual`` may relax (dotted scenario keys, as in --set).
+FEEDBACK_TIMEOUT_KEY = "controller.watchdog.feedback_timeout_periods"
+COMMAND_TIMEOUT_KEY = "plant.command_timeout_periods"
 
 
 def parse_logfmt(line: str) -> dict[str, str]:
-    """Parse one ``key=value key="quoted value"`` line (otsm_rt.log format)."""
+    r"""Parse one ``key=value key="quoted value"`` line as :mod:`otsm_rt.log` writes it.
+
+    The inverse of ``otsm_rt.log.format_fields`` for its string output: a bare value runs to
+    the next space; a quoted one undoes ``\\``, ``\"``, ``\n``, ``\r``, ``\t`` and
+    ``\xNN``. Words without ``=`` (timestamp, level, logger name) are skipped. Not shlex: an
+    apostrophe in a bare value (``error=can't``) must not swallow the rest of the line.
+    """
     out: dict[str, str] = {}
-    try:
-        tokens = shlex.split(line)
-    except ValueError:
-        tokens = line.split()
-    for tok in tokens:
-        k, sep, v = tok.partition("=")
-        if sep:
-            out[k] = v
+    i, n = 0, len(line)
+    while i < n:
+        while i < n and line[i] == " ":
+            i += 1
+        j = i
+        while j < n and line[j] not in " =":
+            j += 1
+        key = line[i:j]
+        if j >= n or line[j] != "=":
+            i = j
+            continue
+        j += 1
+        if j < n and line[j] == '"':
+            buf: list[str] = []
+            j += 1
+            while j < n and line[j] != '"':
+                c = line[j]
+                if c == "\\" and j + 1 < n:
+                    e = line[j + 1]
+                    if e == "x" and _is_hex(line[j + 2 : j + 4]):
+                        buf.append(chr(int(line[j + 2 : j + 4], 16)))
+                        j += 4
+                        continue
+                    buf.append(_UNESCAPE.get(e, e))
+                    j += 2
+                    continue
+                buf.append(c)
+                j += 1
+            value = "".join(buf)
+            j += 1  # the closing quote
+        else:
+            k = j
+            while k < n and line[k] != " ":
+                k += 1
+            value = line[j:k]
+            j = k
+        if key:
+            out[key] = value
+        i = j
     return out
+
+
+_UNESCAPE = {"n": "\n", "r": "\r", "t": "\t"}
+
+
+def _is_hex(text: str) -> bool:
+    return len(text) == 2 and all(c in "0123456789abcdefABCDEF" for c in text)
 
 
 def last_event(log_path: Path, name: str) -> dict[str, str]:
@@ -102,8 +159,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-rt", action="store_true",
                    help="run controller and plant without SCHED_FIFO/mlockall (they request it "
                         "by default and fall back with a warning where it is not permitted)")
+    p.add_argument("--strict-timeouts", action="store_true",
+                   help="--bus virtual: keep the configured watchdog timeouts (by default they "
+                        "are relaxed there, and the report says so, because three 1 kHz loops "
+                        "share one GIL)")
     p.add_argument("--uml-timeout", type=float, default=600.0, help=argparse.SUPPRESS)
     return p
+
+
+class UsageError(ValueError):
+    """A bad command line (exit 2): the message names the flag."""
+
+
+def child_configs(args: argparse.Namespace, cpath: Path, ppath: Path) -> tuple[Any, Any]:
+    """(ControllerConfig, PlantConfig) the children run with: the YAML files the bench wrote plus
+    ``--controller-arg`` / ``--plant-arg``, resolved the way otsm-controller and otsm-plant do.
+
+    Why here: a bad child argument must fail on the host with exit 2 before any guest boots or
+    process starts (not as "plant did not become ready" later), and ``--bus virtual``, which runs
+    the cores in threads, needs the same effective configuration the processes would use.
+    """
+    from otsm_rt import controller as ctl
+    from otsm_rt.config import ConfigError, load_controller_config
+    from plant_emulator import cli as plant_cli
+
+    def parse(parser: argparse.ArgumentParser, flag: str, extra: list[str]) -> argparse.Namespace:
+        try:
+            return parser.parse_args(["--config", "-", *extra])
+        except SystemExit:  # argparse printed "otsm-plant: error: ..." on stderr
+            raise UsageError(f"{flag}: {' '.join(extra)}: not accepted by {parser.prog} "
+                             "(its message is above)") from None
+
+    cargs = parse(ctl.build_parser(), "--controller-arg", list(args.controller_arg))
+    pargs = parse(plant_cli.build_parser(), "--plant-arg", list(args.plant_arg))
+    pargs.config = str(ppath)
+    try:
+        ccfg = load_controller_config(cpath, cargs.set)
+    except ConfigError as exc:
+        raise UsageError(f"--controller-arg: {exc.key}: {exc.message}") from None
+    try:
+        pcfg, _ = plant_cli.build_config(pargs)
+    except ConfigError as exc:
+        raise UsageError(f"--plant-arg: {exc.key}: {exc.message}") from None
+    return ccfg, pcfg
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    for flag, value in (("--duration", args.duration), ("--tol", args.tol),
+                        ("--ready-timeout", args.ready_timeout)):
+        if not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{flag}: must be a positive number, got {value}")
 
 
 def _progress(enabled: bool, text: str) -> None:
@@ -136,20 +241,49 @@ def decide_bus(args: argparse.Namespace) -> tuple[str, str]:
 
 
 def run_in_uml(args: argparse.Namespace, argv: list[str], why: str) -> int:
-    from otsm_tools.uml_run import run_in_guest
+    from otsm_tools.uml_run import GuestError, UmlError, UmlUnavailable, run_in_guest
 
     _say(f"otsm-bench: {why}")
-    inner = [sys.executable, "-m", "otsm_tools.bench", *argv, "--bus", "socketcan"]
-    if args.out is None:
-        # The run dir must be on the host filesystem (the guest's /tmp is its own tmpfs).
-        args.out = default_out()
-        inner += ["--out", str(args.out)]
+    # The run dir must be a host directory the guest sees: the guest's /tmp, /run and /dev/shm
+    # are its own tmpfs, so a run dir below them is created here and shared explicitly (else
+    # the trace, logs and plots would vanish with the guest).
+    out = (args.out or default_out()).resolve()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _say(f"otsm-bench: --out {out}: cannot create it: {exc.strerror or exc}")
+        return EXIT_USAGE
+    inner = [sys.executable, "-m", "otsm_tools.bench", *argv, "--bus", "socketcan",
+             "--out", str(out)]
     env = dict(os.environ)
     env["OTSM_BENCH_MACHINE"] = "UML guest"
     if sys.stderr.isatty() and not args.json:
         env["OTSM_BENCH_PROGRESS"] = "1"  # the guest's stderr is a pipe; the user's is a terminal
-    return run_in_guest(inner, cwd=os.getcwd(), env=env, timeout=args.uml_timeout,
-                        channels=[args.channel])
+    try:
+        return run_in_guest(inner, cwd=os.getcwd(), env=env, timeout=args.uml_timeout,
+                            channels=[args.channel], shares=[str(out)])
+    except (UmlUnavailable, GuestError) as exc:
+        _say(f"otsm-bench: the user-mode-Linux guest could not run the bench: {exc}")
+        return EXIT_RUN_FAILED
+    except (UmlError, ValueError) as exc:  # an unshareable --out (all of /tmp), a bad channel
+        _say(f"otsm-bench: {exc}")
+        return EXIT_USAGE
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM during a run: unwinds like Ctrl-C, so every ``finally`` stops the children."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the cleanup
+    raise Terminated()
+
+
+def _catch_sigterm() -> Any:
+    """Install the SIGTERM handler (main thread only); return the previous one, or None."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 def default_out() -> Path:
@@ -157,21 +291,23 @@ def default_out() -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """0: clean run, settled; 1: the run failed (reported); 2: bad command line or scenario."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        _say(f"otsm-bench: --duration: must be a positive number of seconds, got {args.duration}")
-        return EXIT_USAGE
-    # Validate the scenario on the host first: a bad file fails fast, before any guest boots.
+    # Validate everything on the host first: bad input fails fast, before any guest boots.
+    import tempfile
+
     from otsm_rt.config import ConfigError, load_scenario
 
     try:
+        _check_args(args)
         scenario = load_scenario(args.scenario, args.set)
-    except ConfigError as exc:
+        with tempfile.TemporaryDirectory(prefix="otsm-bench-") as tmp:
+            child_configs(args, *write_configs(scenario, Path(tmp), args.channel, "socketcan"))
+        mode, why = decide_bus(args)
+    except (ConfigError, UsageError) as exc:
         _say(f"otsm-bench: {exc}")
         return EXIT_USAGE
-    try:
-        mode, why = decide_bus(args)
     except SystemExit as exc:
         _say(str(exc))
         return EXIT_USAGE
@@ -179,15 +315,30 @@ def main(argv: list[str] | None = None) -> int:
         return run_in_uml(args, argv, why)
     machine = os.environ.get("OTSM_BENCH_MACHINE") or ("host" if mode == "virtual" else "native")
     out = (args.out or default_out()).resolve()
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _say(f"otsm-bench: --out {out}: cannot create it: {exc.strerror or exc}")
+        return EXIT_USAGE
     if not args.json:
         _say(f"otsm-bench: {why}; machine: {machine}; run dir {out}")
-    if mode == "virtual":
-        from otsm_tools.bench_virtual import run_virtual
+    # SIGTERM (a CI timeout, systemd, kill) must stop the children like Ctrl-C does: they run
+    # in their own sessions, so without this they would outlive the bench, still on the bus.
+    previous = _catch_sigterm()
+    try:
+        if mode == "virtual":
+            from otsm_tools.bench_virtual import run_virtual
 
-        run = run_virtual(args, scenario, out)
-    else:
-        run = run_processes(args, scenario, out)
+            run = run_virtual(args, scenario, out)
+        else:
+            run = run_processes(args, scenario, out)
+    except KeyboardInterrupt as exc:  # the children were stopped in order on the way out
+        _say(f"\notsm-bench: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}"
+             f"; partial run in {out}")
+        return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     report = build_report(args, scenario, out, run, mode, machine)
     if args.json:
         print(json.dumps(report, sort_keys=False))
@@ -219,6 +370,7 @@ def write_configs(scenario: Any, out: Path, channel: str, interface: str) -> tup
 def run_processes(args: argparse.Namespace, scenario: Any, out: Path) -> dict[str, Any]:
     """Start recorder, controller, plant; run; stop in order; return what happened."""
     cpath, ppath = write_configs(scenario, out, args.channel, "socketcan")
+    configs = child_configs(args, cpath, ppath)
     mcap = out / "run.mcap"
     py = sys.executable
     rt = ["--no-rt"] if args.no_rt else []
@@ -233,7 +385,9 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path) -> dict[st
                             "socketcan", "--channel", args.channel, *rt, *args.plant_arg], out)
     children = [recorder, controller, plant]
     tty = (sys.stderr.isatty() or os.environ.get("OTSM_BENCH_PROGRESS") == "1") and not args.json
-    result: dict[str, Any] = {"children": children, "mcap": mcap, "errors": []}
+    result: dict[str, Any] = {"children": children, "mcap": mcap, "errors": [],
+                              "configs": configs}
+    died: set[str] = set()
     try:
         # Recorder and controller first, so the trace and the loop see the plant's first frame.
         for c in (recorder, controller):
@@ -252,18 +406,19 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path) -> dict[st
             for c in children:
                 c.poll_notify()
                 if not c.alive():
+                    died.add(c.name)
                     result["errors"].append(f"{c.name} died during the run (exit "
                                             f"{c.proc.poll()}):\n{c.log_tail()}")
                     return result
             _progress(tty, f"  {elapsed:5.1f}/{args.duration:.1f} s  " + "  ".join(
                 f"{c.name}: {c.status or 'running'}" for c in children))
             time.sleep(0.1)
-        _progress(tty, "")
     finally:
+        _progress(tty, "")
         for c in (controller, plant, recorder):  # controller first: its last frame is safe
             if c.proc is not None:
                 c.terminate()
-                if c.proc is not None and c.returncode not in (0, None):
+                if c.returncode not in (0, None) and c.name not in died:
                     result["errors"].append(f"{c.name} exited {c.returncode}:\n{c.log_tail()}")
     return result
 
@@ -290,11 +445,23 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
                                            / scenario.controller.force_bound)
                            if scenario.plant.initial_velocity == 0 else None),
     }
+    ccfg, pcfg = run.get("configs") or (scenario.controller, scenario.plant)
+    relaxed: dict[str, Any] = run.get("relaxed_timeouts") or {}
+    report["relaxed_timeouts"] = relaxed
+    # Bus gaps are judged against the timeouts as configured (before any relaxation): how often
+    # the strict watchdogs would have tripped on this run.
+    strict = {
+        "encoder": relaxed.get(FEEDBACK_TIMEOUT_KEY, {}).get(
+            "configured", ccfg.watchdog.feedback_timeout_periods) * ccfg.period_s,
+        "command": relaxed.get(COMMAND_TIMEOUT_KEY, {}).get(
+            "configured", pcfg.command_timeout_periods) * pcfg.period_s,
+    }
     metrics: dict[str, Any] = {}
     if mcap.exists():
         try:
             metrics = trace_metrics(mcap, scenario, tol=args.tol,
-                                    plot_dir=None if args.no_plot else out / "plots")
+                                    plot_dir=None if args.no_plot else out / "plots",
+                                    timeouts_s=strict)
         except Exception as exc:  # a broken trace is a failed run, reported, not a traceback
             errors.append(f"reading {mcap}: {exc}")
     else:
@@ -313,13 +480,31 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
             report.setdefault("controller_cpu_percent", _num(stats.get("cpu_percent")))
     report.setdefault("missed_periods", None)
     report.setdefault("period_lateness_us", None)
+    report.setdefault("controller_faults", None)
+    faults = report["controller_faults"]
+    if faults not in (None, "", "none", "0"):
+        # A latched fault put the axis in the safe state (u = 0): never a clean run, even when
+        # x1 happened to stay inside the tolerance (friction holds a stopped axis).
+        errors.append(f"controller latched {faults} and went to the safe state (u = 0); "
+                      f"see {run_log(run, 'controller')}"
+                      + ("; the configured watchdog timeouts were kept on --bus virtual, where "
+                         "three 1 kHz loops share one GIL (see bus_gaps)"
+                         if mode == "virtual" and not relaxed else ""))
     report["mcap"] = str(mcap)
-    report["plots"] = str(out / "plots") if not args.no_plot and mcap.exists() else None
+    report["plots"] = str(out / "plots") if "plot_files" in report else None
     report["logs"] = {c.name: str(c.log_path) for c in run.get("children", [])}
     report["errors"] = errors
     report["settled"] = report.get("settling_time_s") is not None
     report["ok"] = not errors and report["settled"]
     return report
+
+
+def run_log(run: dict[str, Any], name: str) -> str:
+    """The log file of child *name* of this run, for error messages."""
+    for c in run.get("children", []):
+        if c.name == name:
+            return str(c.log_path)
+    return f"the {name} log"
 
 
 def _fmt_dist(d: dict[str, Any] | None) -> str:
@@ -352,6 +537,15 @@ def format_report(r: dict[str, Any]) -> str:
     ]
     if r.get("plots"):
         lines.append(f"  plots             {r['plots']}")
+    gaps = r.get("bus_gaps") or {}
+    for what, key in (("encoder", "controller feedback"), ("command", "plant command")):
+        g = gaps.get(what)
+        if g and g.get("max_gap_ms") is not None:
+            lines.append(f"  {what + ' gaps':<18}{g['over_timeout']} longer than the {key} "
+                         f"timeout {g['timeout_ms']:g} ms (max gap {g['max_gap_ms']:.1f} ms)")
+    for key, v in (r.get("relaxed_timeouts") or {}).items():
+        lines.append(f"  relaxed timeout   {key} {v['configured']:g} -> {v['used']:g} periods "
+                     f"({v['why']})")
     for e in r.get("errors", []):
         lines.append(f"  ERROR: {e}")
     if r.get("controller_faults") not in (None, "none", "0", ""):

@@ -1,7 +1,9 @@
 """Child-process supervision for the bench: start, wait for sd_notify READY, stop, collect.
 
-Each child gets its own ``NOTIFY_SOCKET`` (a datagram socket in the run directory), so the bench
-knows exactly when the controller's and the emulator's loops run, the same way systemd does.
+Each child gets its own ``NOTIFY_SOCKET`` (a datagram socket in the run directory, or an abstract
+``@name`` when the run directory's path is too long for ``sun_path``), so the bench knows exactly
+when the controller's and the emulator's loops run, the same way systemd does. Children run in
+their own sessions: a Ctrl-C at the terminal reaches only the bench, which stops them in order.
 """
 
 from __future__ import annotations
