@@ -15,6 +15,9 @@ Where the bus comes from (``--bus``):
 - ``virtual``: python-can's in-process ``virtual`` bus — the three run as threads of this
   process (python-can's virtual bus does not cross processes). For a quick look without vcan.
   The watchdog timeouts are relaxed there unless ``--strict-timeouts`` (see bench_virtual).
+  They are relaxed the same way inside the UML guest (one CPU, slow system calls); natively they
+  are always the configured ones. The report lists every relaxed key under ``relaxed_timeouts``
+  and counts, in ``bus_gaps``, the gaps the strict watchdogs would have tripped on.
 
 Exit status: 0 clean run that settled; 1 the run failed (a child died, a latched controller
 fault, no trace, not settled: the report says which); 2 bad command line, scenario or child
@@ -42,6 +45,9 @@ EXIT_RUN_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
+
+WHY_GUEST = ("UML guest: one CPU with slow system calls stalls the loops for tens of ms under "
+             "host load (correctness here, not timing); --strict-timeouts keeps it")
 
 #: The two watchdog keys ``--bus virtual`` may relax (dotted scenario keys, as in --set).
 FEEDBACK_TIMEOUT_KEY = "controller.watchdog.feedback_timeout_periods"
@@ -160,9 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run controller and plant without SCHED_FIFO/mlockall (they request it "
                         "by default and fall back with a warning where it is not permitted)")
     p.add_argument("--strict-timeouts", action="store_true",
-                   help="--bus virtual: keep the configured watchdog timeouts (by default they "
-                        "are relaxed there, and the report says so, because three 1 kHz loops "
-                        "share one GIL)")
+                   help="keep the configured watchdog timeouts on --bus virtual and in the UML "
+                        "guest (by default both are relaxed to 0.1 s there, and the report says "
+                        "so: three 1 kHz loops share one GIL, or one slow guest CPU)")
     p.add_argument("--uml-timeout", type=float, default=600.0, help=argparse.SUPPRESS)
     return p
 
@@ -331,7 +337,8 @@ def main(argv: list[str] | None = None) -> int:
 
             run = run_virtual(args, scenario, out)
         else:
-            run = run_processes(args, scenario, out)
+            guest = machine == "UML guest"
+            run = run_processes(args, scenario, out, relax=WHY_GUEST if guest else None)
     except KeyboardInterrupt as exc:  # the children were stopped in order on the way out
         _say(f"\notsm-bench: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}"
              f"; partial run in {out}")
@@ -367,10 +374,28 @@ def write_configs(scenario: Any, out: Path, channel: str, interface: str) -> tup
     return cpath, ppath
 
 
-def run_processes(args: argparse.Namespace, scenario: Any, out: Path) -> dict[str, Any]:
-    """Start recorder, controller, plant; run; stop in order; return what happened."""
+def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
+                  relax: str | None = None) -> dict[str, Any]:
+    """Start recorder, controller, plant; run; stop in order; return what happened.
+
+    *relax* (a reason) raises both watchdog timeouts as ``--bus virtual`` does — used in the UML
+    guest, whose one CPU stalls for tens of ms under host load — and the report lists it.
+    """
+    from otsm_tools.bench_virtual import relax_timeouts
+
     cpath, ppath = write_configs(scenario, out, args.channel, "socketcan")
     configs = child_configs(args, cpath, ppath)
+    relaxed: dict[str, Any] = {}
+    extra_c: list[str] = []
+    extra_p: list[str] = []
+    if relax is not None:
+        ccfg, pcfg, relaxed = relax_timeouts(args, *configs, why=relax)
+        configs = (ccfg, pcfg)
+        if FEEDBACK_TIMEOUT_KEY in relaxed:
+            extra_c = ["--set", "watchdog.feedback_timeout_periods="
+                       f"{ccfg.watchdog.feedback_timeout_periods!r}"]
+        if COMMAND_TIMEOUT_KEY in relaxed:
+            extra_p = ["--set", f"command_timeout_periods={pcfg.command_timeout_periods!r}"]
     mcap = out / "run.mcap"
     py = sys.executable
     rt = ["--no-rt"] if args.no_rt else []
@@ -380,13 +405,15 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path) -> dict[st
                                   "--meta", f"scenario={scenario.name}"], out)
     controller = Child("controller", [py, "-m", "otsm_rt.controller", "--config", str(cpath),
                                       "--interface", "socketcan", "--channel", args.channel,
-                                      "--auto-enable", *rt, *args.controller_arg], out)
+                                      "--auto-enable", *rt, *args.controller_arg, *extra_c],
+                       out)
     plant = Child("plant", [py, "-m", "plant_emulator", "--config", str(ppath), "--interface",
-                            "socketcan", "--channel", args.channel, *rt, *args.plant_arg], out)
+                            "socketcan", "--channel", args.channel, *rt, *args.plant_arg,
+                            *extra_p], out)
     children = [recorder, controller, plant]
     tty = (sys.stderr.isatty() or os.environ.get("OTSM_BENCH_PROGRESS") == "1") and not args.json
     result: dict[str, Any] = {"children": children, "mcap": mcap, "errors": [],
-                              "configs": configs}
+                              "configs": configs, "relaxed_timeouts": relaxed}
     died: set[str] = set()
     try:
         # Recorder and controller first, so the trace and the loop see the plant's first frame.

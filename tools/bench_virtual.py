@@ -60,7 +60,8 @@ def _explicit(key: str, overrides: Iterable[str]) -> bool:
     return False
 
 
-def relax_timeouts(args: argparse.Namespace, ccfg: Any, pcfg: Any) -> tuple[Any, Any, dict]:
+def relax_timeouts(args: argparse.Namespace, ccfg: Any, pcfg: Any,
+                   why: str = WHY_RELAXED) -> tuple[Any, Any, dict]:
     """The configs with both watchdog timeouts raised to RELAXED_TIMEOUT_S, and what changed.
 
     Kept as configured with ``--strict-timeouts``, when the key was set explicitly (``--set``
@@ -78,12 +79,12 @@ def relax_timeouts(args: argparse.Namespace, ccfg: Any, pcfg: Any) -> tuple[Any,
     if have < want and not _explicit(FEEDBACK_TIMEOUT_KEY, ctl_sets):
         ccfg = dataclasses.replace(ccfg, watchdog=dataclasses.replace(
             ccfg.watchdog, feedback_timeout_periods=want))
-        relaxed[FEEDBACK_TIMEOUT_KEY] = {"configured": have, "used": want, "why": WHY_RELAXED}
+        relaxed[FEEDBACK_TIMEOUT_KEY] = {"configured": have, "used": want, "why": why}
     want = RELAXED_TIMEOUT_S / pcfg.period_s
     have = pcfg.command_timeout_periods
     if have < want and not _explicit(COMMAND_TIMEOUT_KEY, plant_sets):
         pcfg = dataclasses.replace(pcfg, command_timeout_periods=want)
-        relaxed[COMMAND_TIMEOUT_KEY] = {"configured": have, "used": want, "why": WHY_RELAXED}
+        relaxed[COMMAND_TIMEOUT_KEY] = {"configured": have, "used": want, "why": why}
     return ccfg, pcfg, relaxed
 
 
