@@ -270,11 +270,16 @@ class ControllerCore:
             self.bus_failing = True
             self._fault(Fault.BUS_OFF, "send failed", error=str(exc) or type(exc).__name__)
 
-    def on_bus_down(self, exc: BaseException, now: float) -> None:
-        """Receiving failed (interface down, backend died): FAULT(BUS_OFF) until the bus is back."""
+    def on_bus_down(self, exc: BaseException, now: float) -> list[can.Message]:
+        """Receiving failed (interface down, backend died): FAULT(BUS_OFF) until the bus is back.
+
+        Returns the safe command, to be tried at once: the drive still holds the last command,
+        and the TX side may well work (the loop sends it best-effort before the reopen backoff).
+        """
         if not self.bus_failing:
             self.bus_failing = True
             self._fault(Fault.BUS_OFF, "receive failed", error=str(exc) or type(exc).__name__)
+        return [self._safe_command()]
 
     def on_bus_reopened(self, description: str) -> None:
         self.bus_failing = False
@@ -377,14 +382,16 @@ class ControllerCore:
                     self._sp_t0 = now
                 x_ref += self.sp_velocity * (now - self._sp_t0)
             u, s = self._control(x - x_ref, v - self.sp_velocity)
+            if u != u or s != s:
+                # NaN u must never reach the wire; NaN s gives u = 0 by sign(NaN) := 0, which
+                # would be an *active* zero: an uncontrolled axis with no fault. Both: a bug.
+                return self.on_internal_error(
+                    ValueError(f"law returned u={u!r} s={s!r} at x={x!r} v={v!r}"), now)
             U = self.U
             if u > U:
                 u = U
             elif u < -U:
                 u = -U
-            elif u != u:  # NaN: never on the wire
-                return self.on_internal_error(ValueError(f"law returned NaN at x={x!r} v={v!r}"),
-                                              now)
             self.regime.update(s, u)
             self.last_s = s
             cmd = _ForceCommand(u, frame.counter, False, False, self._cmd_ctr.next())
@@ -616,7 +623,8 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
 
     Returns 0. Never raises on bus errors: a failing send/recv latches FAULT(BUS_OFF), the loop
     keeps going and, when the backend is gone, reopens it via *reopen* with backoff. On exit:
-    STOPPING=1, final status + safe command (last frame on the bus), drained, bus shut down.
+    STOPPING=1, final status + safe command (last frame on the bus), drained, bus shut down --
+    also when the loop itself raises (a bug outside the handlers), which is then re-raised.
     """
     log = log if log is not None else _log
     stop = stop if stop is not None else threading.Event()
@@ -648,6 +656,7 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
                 core.on_sent(m, wall())
 
     dead = False
+    crashed: BaseException | None = None
     if notifier is not None:
         notifier.ready(core.status_line())
     olog.event(log, "running", bus=describe(bus), node_id=core.node_id,
@@ -685,7 +694,11 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
                 msg = recv(timeout)
             except Exception as exc:  # any receive failure is a bus failure, never a crash
                 now = clock()
-                core.on_bus_down(exc, now)
+                for m in core.on_bus_down(exc, now):
+                    try:  # best effort; success is not "recovered" (receiving still failed)
+                        send(m)
+                    except Exception as send_exc:
+                        core.on_send_error(m, send_exc, now)
                 dead = True
                 continue
             now = clock()
@@ -715,6 +728,9 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
                 on_iter()
     except KeyboardInterrupt:  # run() used without install_signal_handlers()
         core.request_stop("KeyboardInterrupt")
+    except BaseException as exc:  # a bug in the loop itself: still end with the safe command
+        crashed = exc
+        core.request_stop(f"loop error: {exc!r}")
     # -------------------------------------------------------------- shutdown
     if notifier is not None:
         notifier.stopping(f"stopping: {core.stop_reason}")
@@ -726,6 +742,8 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
         bus.shutdown()
     except Exception as exc:
         olog.event(log, "bus_shutdown_failed", level="warning", error=repr(exc))
+    if crashed is not None:
+        raise crashed
     return 0
 
 

@@ -476,6 +476,7 @@ class RegimeTracker:
         "_prev_s",
         "_prev_a",
         "instant",
+        "_zeros",
     )
 
     def __init__(
@@ -496,6 +497,7 @@ class RegimeTracker:
         self.s_floor = float(s_floor)
         self._ring = bytearray(window)
         self._sw_ring = bytearray(window)
+        self._zeros = bytes(window)  # reset() copies it in: a memcpy, not a Python loop
         self._counts = [0, 0, 0, 0]
         self.reset()
 
@@ -504,9 +506,10 @@ class RegimeTracker:
         self._k = 0
         self._i = 0
         self._filled = 0
-        for j in range(self.window):
-            self._ring[j] = 0
-            self._sw_ring[j] = 0
+        # O(window) in C, no allocation: the controller resets on every set-point change,
+        # which a streamed trajectory makes a per-cycle call.
+        self._ring[:] = self._zeros
+        self._sw_ring[:] = self._zeros
         self._counts[0] = self._counts[1] = self._counts[2] = self._counts[3] = 0
         self._sw_sum = 0
         self._u_sign = 0

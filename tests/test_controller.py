@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+import time
 
 import can
 import pytest
@@ -18,7 +20,7 @@ from hypothesis import strategies as st
 from otsm_rt import codec, laws
 from otsm_rt.codec import ControlCmd, Fault, MsgType, Reject, State, Target
 from otsm_rt.config import ControllerConfig, LimitsConfig, WatchdogConfig
-from otsm_rt.controller import ControllerCore, fault_names
+from otsm_rt.controller import ControllerCore, LoopHooks, fault_names, run
 
 try:  # the emulator's plant model, when it exists; else a local double integrator
     from plant_emulator.plant import Plant
@@ -626,3 +628,96 @@ def test_drive_status_changes_are_logged_not_faulted(caplog):
     assert lines == ["event=drive_status old=0 new=3 changes_not_logged=0",
                      "event=drive_status old=0 new=3 changes_not_logged=3"]
     assert rig.core.state == State.ACTIVE
+
+
+# ------------------------------------------------------------------------------ review fixes
+def test_a_nan_surface_is_an_internal_fault_not_a_silent_zero():
+    """A law that yields s = NaN (a bug) returns u = 0 by sign(NaN) := 0; sent as an ACTIVE,
+    non-safe command that would leave the axis uncontrolled with no fault. It must be
+    FAULT(INTERNAL) with the safe command instead."""
+    rig = active_rig()
+    rig.tick()
+    assert not one_command(rig.encoder(-0.5, 0.0)).safe
+    rig.core._control = lambda x1, x2: (0.0, math.nan)
+    rig.tick()
+    cmd = one_command(rig.encoder(-0.5, 0.0))
+    assert cmd.safe and cmd.fault and cmd.force == 0.0
+    assert rig.core.state == State.FAULT and rig.core.faults & Fault.INTERNAL
+    assert not rig.core.healthy
+    # latched: the next (fine) frame is still answered safe
+    rig.core._control = rig.core._law.control
+    rig.tick()
+    assert one_command(rig.encoder(-0.5, 0.0)).safe
+
+
+class ScriptedBus:
+    """A bus for :func:`run`: ``recv`` plays a script (frame, exception or None), then idles;
+    ``send`` records decoded frames. ``events`` is the order in which the loop did things."""
+
+    channel_info = "scripted"
+
+    def __init__(self, script) -> None:
+        self.script = list(script)
+        self.events: list[tuple[str, object]] = []
+        self.closed = False
+
+    def recv(self, timeout=None):
+        if self.script:
+            item = self.script.pop(0)
+        else:
+            item = None
+            time.sleep(min(timeout or 0.0, 1e-3))
+        if isinstance(item, BaseException):
+            self.events.append(("recv_error", item))
+            raise item
+        self.events.append(("recv", item))
+        return item
+
+    def send(self, msg, timeout=None) -> None:
+        self.events.append(("send", codec.decode(msg)))
+
+    def shutdown(self) -> None:
+        self.closed = True
+
+    def force_commands(self) -> list:
+        return [f for k, f in self.events if k == "send" and isinstance(f, codec.ForceCommand)]
+
+
+def test_receive_failure_sends_the_safe_command_before_the_reopen_backoff():
+    """recv() failing while ACTIVE: the drive still holds the last (active) command. The safe
+    command must be tried at once, not only after the reopen backoff and a feedback timeout."""
+    rig = Rig(auto_enable=True)
+    bus = ScriptedBus([rig.encoder_msg(-0.5, 0.0), can.CanOperationError("recv: ENETDOWN")])
+    stop = threading.Event()
+
+    def on_iteration() -> None:
+        if any(k == "recv_error" for k, _ in bus.events) and len(bus.force_commands()) >= 3:
+            stop.set()
+
+    assert run(bus, rig.core, stop=stop, hooks=LoopHooks(on_iteration=on_iteration)) == 0
+    assert not bus.force_commands()[0].safe  # the active answer to the encoder frame
+    i = next(j for j, (k, _) in enumerate(bus.events) if k == "recv_error")
+    kind, frame = bus.events[i + 1]
+    assert kind == "send" and isinstance(frame, codec.ForceCommand), bus.events[i:i + 3]
+    assert frame.safe and frame.fault and frame.force == 0.0
+    assert rig.core.faults & Fault.BUS_OFF
+
+
+def test_an_exception_in_the_loop_itself_still_ends_with_the_safe_command():
+    """Outside the handlers' try (notifier, recovery, hooks...) a bug must not skip the
+    shutdown: final status + safe command, bus shut down, and the error still propagates."""
+    rig = Rig(auto_enable=True)
+    bus = ScriptedBus([rig.encoder_msg(-0.5, 0.0)])
+
+    def on_iteration() -> None:
+        if bus.force_commands():
+            raise RuntimeError("bug in the loop")
+
+    with pytest.raises(RuntimeError, match="bug in the loop"):
+        run(bus, rig.core, hooks=LoopHooks(on_iteration=on_iteration))
+    cmds = bus.force_commands()
+    assert not cmds[0].safe
+    kind, last = bus.events[-1]
+    assert kind == "send" and isinstance(last, codec.ForceCommand)
+    assert last.safe and last.force == 0.0
+    assert rig.core.state == State.STOPPED and bus.closed

@@ -306,6 +306,23 @@ def test_tracker_is_fixed_size_and_reports_the_window_majority():
     assert tr.regime == Regime.REACHING
 
 
+def test_tracker_reset_is_a_fresh_tracker_with_the_same_rings():
+    """reset() zeroes the preallocated rings in place: afterwards the tracker matches a new one
+    sample for sample, also once the window wraps (stale ring entries would skew the majority)."""
+    s, u = _relay_sliding(n=600)
+    used = RegimeTracker(window=50)
+    ring, sw_ring = used._ring, used._sw_ring
+    for sj, uj in zip(s.tolist(), u.tolist(), strict=True):
+        used.update(sj, uj)
+    used.reset()
+    assert used._ring is ring and used._sw_ring is sw_ring and len(ring) == 50
+    assert not any(ring) and not any(sw_ring)
+    fresh = RegimeTracker(window=50)
+    for sj, uj in zip(s[::-1].tolist(), u[::-1].tolist(), strict=True):
+        assert used.update(sj, uj) == fresh.update(sj, uj)
+        assert used.regime == fresh.regime and used.switches_in_window == fresh.switches_in_window
+
+
 def test_tracker_rejects_bad_parameters():
     with pytest.raises(ValueError, match="window"):
         RegimeTracker(window=1)
