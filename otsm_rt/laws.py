@@ -202,7 +202,33 @@ class Law:
         return self.kind
 
 
-class OtsmLaw(Law):
+class _ParabolicLaw(Law):
+    """Laws whose surface is the parabola ``s = x1 + c*x2|x2|`` (OTSM with c = alpha*m/U, the
+    time-optimal curve with c = m/(2U)): one vectorised surface for both."""
+
+    _c: Any
+
+    def _surface_array(self, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore", over="ignore"):
+            return x1 + self._c * x2 * np.abs(x2)
+
+    def surface_into(
+        self, x1: np.ndarray, x2: np.ndarray, out: np.ndarray, scratch: np.ndarray
+    ) -> np.ndarray:
+        # the scalar path's operations in its order, (c*x2)*|x2| + x1: bit-identical
+        with np.errstate(invalid="ignore", over="ignore"):
+            np.abs(x2, out=scratch)
+            np.multiply(x2, self._c, out=out)
+            out *= scratch
+            out += x1
+        return out
+
+    def curve_x1(self, x2: Any) -> np.ndarray:
+        x2 = np.asarray(x2, dtype=float)
+        return -self._c * x2 * np.abs(x2)
+
+
+class OtsmLaw(_ParabolicLaw):
     """Optimal terminal sliding mode: ``s = x1 + alpha*m/U*x2|x2|``, ``u = -U sign(s)``.
 
     ``alpha`` may be a numpy array (one value per trajectory) for the vectorised path only.
@@ -228,30 +254,11 @@ class OtsmLaw(Law):
             return self.force_bound, s
         return 0.0, s
 
-    def _surface_array(self, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-        with np.errstate(invalid="ignore", over="ignore"):
-            return x1 + self._c * x2 * np.abs(x2)
-
-    def surface_into(
-        self, x1: np.ndarray, x2: np.ndarray, out: np.ndarray, scratch: np.ndarray
-    ) -> np.ndarray:
-        # the scalar path's operations in its order, (c*x2)*|x2| + x1: bit-identical
-        with np.errstate(invalid="ignore", over="ignore"):
-            np.abs(x2, out=scratch)
-            np.multiply(x2, self._c, out=out)
-            out *= scratch
-            out += x1
-        return out
-
-    def curve_x1(self, x2: Any) -> np.ndarray:
-        x2 = np.asarray(x2, dtype=float)
-        return -self._c * x2 * np.abs(x2)
-
     def describe(self) -> str:
         return f"otsm(alpha={self.alpha:g})" if np.ndim(self.alpha) == 0 else "otsm(alpha=[...])"
 
 
-class BangBangLaw(Law):
+class BangBangLaw(_ParabolicLaw):
     """Time-optimal bang-bang: switching curve ``x1 + m/(2U) x2|x2| = 0``.
 
     Off the curve ``u = -U sign(sigma)``; *on* the curve the optimal control decelerates along
@@ -278,20 +285,6 @@ class BangBangLaw(Law):
                 return self.force_bound, s
         return 0.0, s
 
-    def _surface_array(self, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-        with np.errstate(invalid="ignore", over="ignore"):
-            return x1 + self._c * x2 * np.abs(x2)
-
-    def surface_into(
-        self, x1: np.ndarray, x2: np.ndarray, out: np.ndarray, scratch: np.ndarray
-    ) -> np.ndarray:
-        with np.errstate(invalid="ignore", over="ignore"):
-            np.abs(x2, out=scratch)
-            np.multiply(x2, self._c, out=out)
-            out *= scratch
-            out += x1
-        return out
-
     def sign_u_at_zero(self, x2: np.ndarray) -> np.ndarray | None:
         return -np.sign(np.nan_to_num(x2, nan=0.0))
 
@@ -304,9 +297,6 @@ class BangBangLaw(Law):
         u = self.force_bound * ((key > 0.0).astype(float) - (key < 0.0).astype(float))
         return u, s
 
-    def curve_x1(self, x2: Any) -> np.ndarray:
-        x2 = np.asarray(x2, dtype=float)
-        return -self._c * x2 * np.abs(x2)
 
 
 class TsmLaw(Law):
