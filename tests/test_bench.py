@@ -426,6 +426,7 @@ def test_decide_bus(monkeypatch) -> None:
     assert mode == "uml" and "asked" in why  # --bus uml even where vcan works
 
     monkeypatch.setattr(vcan, "vcan_reason", reason("the kernel has no SocketCAN"))
+    monkeypatch.setattr(vcan, "kernel_has_can", lambda: False)
     mode, why = decide_bus(_args())
     assert mode == "uml" and "the kernel has no SocketCAN" in why and "vcan0" in why
     with pytest.raises(SystemExit, match="vcan0 unusable: the kernel has no SocketCAN"):
@@ -436,6 +437,22 @@ def test_decide_bus(monkeypatch) -> None:
 
     monkeypatch.setattr(vcan, "vcan_reason", no_probe)
     assert decide_bus(_args("--bus", "virtual"))[0] == "virtual"
+
+
+def test_decide_bus_brings_up_vcan_on_a_kernel_with_can(monkeypatch) -> None:
+    """A normal Linux box (kernel has CAN, vcan0 not up): otsm-vcan up, never the guest; when
+    that is not permitted, a clear error naming the way out, exit path not the guest."""
+    from otsm_tools import vcan
+
+    monkeypatch.setattr(vcan, "vcan_reason", lambda ch: f"cannot bind {ch}")
+    monkeypatch.setattr(vcan, "kernel_has_can", lambda: True)
+    ups: list[list[str]] = []
+    monkeypatch.setattr(vcan, "cmd_up", lambda chs: ups.append(list(chs)) or 0)
+    mode, why = decide_bus(_args())
+    assert mode == "socketcan" and "brought up" in why and ups == [["vcan0"]]
+    monkeypatch.setattr(vcan, "cmd_up", lambda chs: 1)  # not root: sudo lines were printed
+    with pytest.raises(SystemExit, match="vcan0 is not up.*--bus uml"):
+        decide_bus(_args())
 
 
 def test_uml_hand_off_runs_on_a_host_run_dir_shared_with_the_guest(tmp_path: Path,

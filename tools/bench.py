@@ -243,6 +243,15 @@ def decide_bus(args: argparse.Namespace) -> tuple[str, str]:
         return "uml", "asked for --bus uml"
     if reason is None:
         return "socketcan", f"native SocketCAN on {args.channel}"
+    from otsm_tools.vcan import cmd_up, kernel_has_can
+
+    if kernel_has_can() and args.channel.startswith("vcan"):
+        # A normal Linux box: the kernel has CAN, vcan0 just is not up yet. Bring it up (root)
+        # or print the sudo lines, rather than booting a guest the machine does not need.
+        if cmd_up([args.channel]) == 0:
+            return "socketcan", f"native SocketCAN on {args.channel} (brought up by otsm-vcan)"
+        raise SystemExit(f"otsm-bench: {args.channel} is not up: run the commands above "
+                         "(or `otsm-bench --bus uml` to use the user-mode-Linux guest)")
     return "uml", f"{args.channel} unusable here ({reason}); running inside a user-mode-Linux guest"
 
 

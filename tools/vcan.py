@@ -56,6 +56,17 @@ def vcan_reason(channel: str = DEFAULT_CHANNEL) -> str | None:
     return None
 
 
+def kernel_has_can() -> bool:
+    """True when this kernel has SocketCAN at all (a CAN_RAW socket can be created)."""
+    if not hasattr(socket, "AF_CAN"):
+        return False
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError:
+        return False
+    return True
+
+
 def has_vcan(channel: str = DEFAULT_CHANNEL) -> bool:
     """True when SocketCAN works natively on *channel* (no UML guest needed)."""
     return vcan_reason(channel) is None
