@@ -1,7 +1,8 @@
 # otsm-controller configuration.
 #
-# Install as /etc/otsm/controller.yaml and edit. Any key can be overridden on the command line:
-#   otsm-controller --config /etc/otsm/controller.yaml --set law.alpha=0.7 --set bus.channel=can1
+# One file per axis: otsm-install-units puts it at /etc/otsm/axis0.yaml, which the unit
+# otsm-controller@axis0 reads (/etc/otsm/%i.yaml). Any key can be overridden on the command line:
+#   otsm-controller --config /etc/otsm/axis0.yaml --set law.alpha=0.7 --set bus.channel=can1
 # Units: positions in "units" (whatever the encoder reports, e.g. m or rad), forces in force units
 # (N or N*m), mass in force*s^2/unit (kg or kg*m^2). Use one consistent system throughout.
 #
