@@ -120,6 +120,7 @@ class ControllerCore:
         self.sp_position = float(cfg.setpoint.position)
         self.sp_velocity = float(cfg.setpoint.velocity)
         self._sp_t0: float | None = None  # start of a velocity ramp (first ACTIVE cycle)
+        self._x_ref_last = self.sp_position  # the ramp's reference at the last ACTIVE cycle
         # lifecycle
         self.state = State.INIT
         self.faults = 0
@@ -381,6 +382,7 @@ class ControllerCore:
                 if self._sp_t0 is None:
                     self._sp_t0 = now
                 x_ref += self.sp_velocity * (now - self._sp_t0)
+                self._x_ref_last = x_ref
             u, s = self._control(x - x_ref, v - self.sp_velocity)
             if u != u or s != s:
                 # NaN u must never reach the wire; NaN s gives u = 0 by sign(NaN) := 0, which
@@ -547,6 +549,11 @@ class ControllerCore:
             return
         self.state = new
         self.revision += 1
+        if old == State.ACTIVE and self._sp_t0 is not None:
+            # Leaving ACTIVE halts a velocity ramp where it was (as a drive halts its profile on
+            # disable): re-enabling later resumes from there instead of jumping v*(time away).
+            self.sp_position = self._x_ref_last
+            self._sp_t0 = None
         if new == State.ACTIVE:
             self.regime.reset()  # classify this activation only
         olog.event(self.log, "state", old=old.name, new=new.name, reason=reason)

@@ -448,6 +448,32 @@ def test_velocity_setpoint_is_a_ramp():
     assert rig.core.state == State.ACTIVE
 
 
+def test_velocity_ramp_halts_while_not_active_and_resumes_where_it_was():
+    """DISABLE halts the ramp at its current reference; after ENABLE it continues from there,
+    not from p + v*(time away) -- no jump of the target on re-enable."""
+    rig = active_rig()
+    t_set = rig.t
+    rig.setpoint(0.0, 1.0)
+    for _ in range(100):
+        rig.tick()
+        rig.encoder(rig.t - t_set, 1.0)
+    halted_at = rig.t - t_set  # the reference at the last active cycle
+    rig.control(ControlCmd.DISABLE)
+    assert rig.core.state == State.READY
+    for _ in range(500):  # 0.5 s away; feedback keeps flowing, axis at rest
+        rig.tick()
+        rig.encoder(halted_at, 0.0)
+    assert rig.core.sp_position == pytest.approx(halted_at)
+    rig.control(ControlCmd.ENABLE)
+    assert rig.core.state == State.ACTIVE
+    rig.tick()
+    # 0.1 ahead of the resumed ramp, moving with it: pulled back. Had the target jumped by
+    # v * 0.5 s it would be 0.4 behind that target and pushed forward instead.
+    frames = rig.encoder(halted_at + 0.1, 1.0)
+    assert one_command(frames).force == -U
+    assert rig.core.sp_position == pytest.approx(halted_at)
+
+
 def test_setpoint_outside_limits_is_refused():
     cfg = make_cfg(limits=LimitsConfig(position_min=-2.0, position_max=2.0, velocity_max=5.0))
     rig = active_rig(cfg=cfg)
