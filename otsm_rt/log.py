@@ -28,6 +28,7 @@ __all__ = [
     "format_fields",
     "format_value",
     "get_logger",
+    "parse_fields",
     "parse_level",
     "under_systemd",
 ]
@@ -211,3 +212,62 @@ def configure(level: int | str = "info", journald: bool | None = None,
 def get_logger(name: str) -> logging.Logger:
     """The logger for ``name`` (pass ``__name__``); :func:`configure` formats all of them."""
     return logging.getLogger(name)
+
+
+def parse_fields(line: str) -> dict[str, str]:
+    r"""Parse one ``key=value key="quoted value"`` line as this module writes it.
+
+    The inverse of :func:`format_fields` for its string output (tools read the daemons'
+    ``event=stats`` lines with it): a bare value runs to
+    the next space; a quoted one undoes ``\\``, ``\"``, ``\n``, ``\r``, ``\t`` and
+    ``\xNN``. Words without ``=`` (timestamp, level, logger name) are skipped. Not shlex: an
+    apostrophe in a bare value (``error=can't``) must not swallow the rest of the line.
+    """
+    out: dict[str, str] = {}
+    i, n = 0, len(line)
+    while i < n:
+        while i < n and line[i] == " ":
+            i += 1
+        j = i
+        while j < n and line[j] not in " =":
+            j += 1
+        key = line[i:j]
+        if j >= n or line[j] != "=":
+            i = j
+            continue
+        j += 1
+        if j < n and line[j] == '"':
+            buf: list[str] = []
+            j += 1
+            while j < n and line[j] != '"':
+                c = line[j]
+                if c == "\\" and j + 1 < n:
+                    e = line[j + 1]
+                    if e == "x" and _is_hex(line[j + 2 : j + 4]):
+                        buf.append(chr(int(line[j + 2 : j + 4], 16)))
+                        j += 4
+                        continue
+                    buf.append(_UNESCAPE.get(e, e))
+                    j += 2
+                    continue
+                buf.append(c)
+                j += 1
+            value = "".join(buf)
+            j += 1  # the closing quote
+        else:
+            k = j
+            while k < n and line[k] != " ":
+                k += 1
+            value = line[j:k]
+            j = k
+        if key:
+            out[key] = value
+        i = j
+    return out
+
+
+_UNESCAPE = {"n": "\n", "r": "\r", "t": "\t"}
+
+
+def _is_hex(text: str) -> bool:
+    return len(text) == 2 and all(c in "0123456789abcdefABCDEF" for c in text)

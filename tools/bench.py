@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from otsm_rt.log import parse_fields as parse_logfmt
 from otsm_tools.procs import Child, wait_ready
 
 EXIT_OK = 0
@@ -52,64 +53,6 @@ WHY_GUEST = ("UML guest: one CPU with slow system calls stalls the loops for ten
 #: The two watchdog keys ``--bus virtual`` may relax (dotted scenario keys, as in --set).
 FEEDBACK_TIMEOUT_KEY = "controller.watchdog.feedback_timeout_periods"
 COMMAND_TIMEOUT_KEY = "plant.command_timeout_periods"
-
-
-def parse_logfmt(line: str) -> dict[str, str]:
-    r"""Parse one ``key=value key="quoted value"`` line as :mod:`otsm_rt.log` writes it.
-
-    The inverse of ``otsm_rt.log.format_fields`` for its string output: a bare value runs to
-    the next space; a quoted one undoes ``\\``, ``\"``, ``\n``, ``\r``, ``\t`` and
-    ``\xNN``. Words without ``=`` (timestamp, level, logger name) are skipped. Not shlex: an
-    apostrophe in a bare value (``error=can't``) must not swallow the rest of the line.
-    """
-    out: dict[str, str] = {}
-    i, n = 0, len(line)
-    while i < n:
-        while i < n and line[i] == " ":
-            i += 1
-        j = i
-        while j < n and line[j] not in " =":
-            j += 1
-        key = line[i:j]
-        if j >= n or line[j] != "=":
-            i = j
-            continue
-        j += 1
-        if j < n and line[j] == '"':
-            buf: list[str] = []
-            j += 1
-            while j < n and line[j] != '"':
-                c = line[j]
-                if c == "\\" and j + 1 < n:
-                    e = line[j + 1]
-                    if e == "x" and _is_hex(line[j + 2 : j + 4]):
-                        buf.append(chr(int(line[j + 2 : j + 4], 16)))
-                        j += 4
-                        continue
-                    buf.append(_UNESCAPE.get(e, e))
-                    j += 2
-                    continue
-                buf.append(c)
-                j += 1
-            value = "".join(buf)
-            j += 1  # the closing quote
-        else:
-            k = j
-            while k < n and line[k] != " ":
-                k += 1
-            value = line[j:k]
-            j = k
-        if key:
-            out[key] = value
-        i = j
-    return out
-
-
-_UNESCAPE = {"n": "\n", "r": "\r", "t": "\t"}
-
-
-def _is_hex(text: str) -> bool:
-    return len(text) == 2 and all(c in "0123456789abcdefABCDEF" for c in text)
 
 
 def last_event(log_path: Path, name: str) -> dict[str, str]:
