@@ -34,6 +34,7 @@ import sys
 import threading
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
@@ -46,6 +47,7 @@ from otsm_rt.clock import MonotonicClock, PeriodicScheduler  # noqa: E402
 from otsm_rt.codec import MsgType  # noqa: E402
 from otsm_rt.config import ControllerConfig  # noqa: E402
 from otsm_rt.controller import ControllerCore, run  # noqa: E402
+from otsm_rt.log import parse_fields  # noqa: E402
 from otsm_rt.stats import Ring  # noqa: E402
 
 M, U, DT = 0.1, 1.0, 1e-3
@@ -107,6 +109,47 @@ def bench_core(duration: float) -> dict:
             "thread_cpu_percent_incl_plant": round(100 * cpu / wall, 2), "final_x": x}
 
 
+_COMMAND_FILTER = [{"can_id": codec.frame_id(0, MsgType.FORCE_COMMAND), "can_mask": 0x7FF,
+                    "extended": False}]
+
+
+@dataclass
+class PlantRun:
+    x: float
+    late: int
+    missed: int
+    round_trip: Ring
+
+
+def _scripted_plant(pbus: can.BusABC, n: int) -> PlantRun:
+    """A 1 kHz double integrator on *pbus*: send Encoder, wait for the ForceCommand answering
+    it until shortly before the next tick (the plant's own deadline), apply it (ZOH)."""
+    ctr = codec.AliveCounter()
+    sched = PeriodicScheduler.from_period_s(DT, MonotonicClock())
+    x, v, u = -1.0, 0.0, 0.0
+    late = 0
+    round_trip = Ring(n + 16)
+    perf = time.perf_counter_ns
+    for _ in range(n):
+        tick = sched.wait_next()
+        x, v = _plant_step(x, v, u)
+        c = ctr.next()
+        a = perf()
+        pbus.send(codec.encode(codec.Encoder(position=x, velocity=v, counter=c), 0))
+        give_up = (tick.deadline_ns + sched.period_ns) * 1e-9 - 100e-6
+        while True:
+            m = pbus.recv(max(0.0, give_up - time.monotonic()))
+            if m is None:
+                late += 1
+                break
+            f = codec.decode(m)
+            if f.answers == c:
+                round_trip.push((perf() - a) / 1e3)
+                u = f.force
+                break
+    return PlantRun(x, late, sched.missed_total, round_trip)
+
+
 def bench_loop(duration: float, rt: bool) -> dict:
     """run() in its own thread, a 1 kHz plant thread on the other side of the virtual bus."""
     ch = f"bench-loop-{uuid.uuid4().hex[:6]}"
@@ -128,36 +171,10 @@ def bench_loop(duration: float, rt: bool) -> dict:
     th.start()
     time.sleep(0.05)
     clockid = time.pthread_getcpuclockid(th.ident)
-    filters = [{"can_id": codec.frame_id(0, MsgType.FORCE_COMMAND), "can_mask": 0x7FF,
-                "extended": False}]
-    pbus = can.Bus(interface="virtual", channel=ch, can_filters=filters)
-    ctr = codec.AliveCounter()
-    sched = PeriodicScheduler.from_period_s(DT, MonotonicClock())
-    x, v, u = -1.0, 0.0, 0.0
-    n = int(duration / DT)
-    late_answers = 0
-    round_trip = Ring(n + 16)
-    perf = time.perf_counter_ns
+    pbus = can.Bus(interface="virtual", channel=ch, can_filters=_COMMAND_FILTER)
     cpu0 = time.clock_gettime(clockid)
     t0 = time.monotonic()
-    for _ in range(n):
-        tick = sched.wait_next()
-        x, v = _plant_step(x, v, u)
-        c = ctr.next()
-        a = perf()
-        pbus.send(codec.encode(codec.Encoder(position=x, velocity=v, counter=c), 0))
-        # wait for the answer until shortly before the next tick (the plant's own deadline)
-        give_up = (tick.deadline_ns + sched.period_ns) * 1e-9 - 100e-6
-        while True:
-            m = pbus.recv(max(0.0, give_up - time.monotonic()))
-            if m is None:
-                late_answers += 1
-                break
-            f = codec.decode(m)
-            if f.answers == c:
-                round_trip.push((perf() - a) / 1e3)
-                u = f.force
-                break
+    plant = _scripted_plant(pbus, int(duration / DT))
     wall = time.monotonic() - t0
     cpu = time.clock_gettime(clockid) - cpu0
     stop.set()
@@ -167,18 +184,9 @@ def bench_loop(duration: float, rt: bool) -> dict:
     return {"latency_us": _summary(core.latency_us), "cycles": cycles,
             "cpu_percent_of_one_core": round(100 * cpu / wall, 2),
             "cpu_us_per_cycle": round(1e6 * cpu / max(cycles, 1), 2),
-            "plant_missed_ticks": sched.missed_total, "answers_missing_by_next_tick": late_answers,
-            "plant_round_trip_us": _summary(round_trip),
-            "final_x": x, "state": core.state.name, "realtime": box.get("rt", "off")}
-
-
-def _logfmt(line: str) -> dict[str, str]:
-    out = {}
-    for part in line.split():
-        k, sep, v = part.partition("=")
-        if sep:
-            out[k] = v
-    return out
+            "plant_missed_ticks": plant.missed, "answers_missing_by_next_tick": plant.late,
+            "plant_round_trip_us": _summary(plant.round_trip),
+            "final_x": plant.x, "state": core.state.name, "realtime": box.get("rt", "off")}
 
 
 def bench_socketcan(channel: str, duration: float, rt: bool) -> dict:
@@ -207,33 +215,8 @@ def bench_socketcan(channel: str, duration: float, rt: bool) -> dict:
     try:
         while b"READY=1" not in ns.recv(4096):
             pass
-        filters = [{"can_id": codec.frame_id(0, MsgType.FORCE_COMMAND), "can_mask": 0x7FF,
-                    "extended": False}]
-        pbus = can.Bus(interface="socketcan", channel=channel, can_filters=filters)
-        ctr = codec.AliveCounter()
-        sched = PeriodicScheduler.from_period_s(DT, MonotonicClock())
-        x, v, u = -1.0, 0.0, 0.0
-        n = int(duration / DT)
-        late = 0
-        round_trip = Ring(n + 16)
-        perf = time.perf_counter_ns
-        for _ in range(n):
-            tick = sched.wait_next()
-            x, v = _plant_step(x, v, u)
-            c = ctr.next()
-            a = perf()
-            pbus.send(codec.encode(codec.Encoder(position=x, velocity=v, counter=c), 0))
-            give_up = (tick.deadline_ns + sched.period_ns) * 1e-9 - 100e-6
-            while True:
-                m = pbus.recv(max(0.0, give_up - time.monotonic()))
-                if m is None:
-                    late += 1
-                    break
-                f = codec.decode(m)
-                if f.answers == c:
-                    round_trip.push((perf() - a) / 1e3)
-                    u = f.force
-                    break
+        pbus = can.Bus(interface="socketcan", channel=channel, can_filters=_COMMAND_FILTER)
+        plant = _scripted_plant(pbus, int(duration / DT))
         pbus.shutdown()
     finally:
         if proc.poll() is None:
@@ -242,7 +225,7 @@ def bench_socketcan(channel: str, duration: float, rt: bool) -> dict:
         ns.close()
     err.seek(0)
     text = err.read()
-    stats = next((_logfmt(ln) for ln in text.splitlines() if "event=stats" in ln), {})
+    stats = next((parse_fields(ln) for ln in text.splitlines() if "event=stats" in ln), {})
     rtline = next((ln.split(": ", 1)[-1] for ln in text.splitlines() if "event=realtime" in ln),
                   "off")
 
@@ -257,8 +240,9 @@ def bench_socketcan(channel: str, duration: float, rt: bool) -> dict:
                                      "max": num("latency_max_us"),
                                      "count": int(num("cycles") or 0)},
             "cpu_percent_of_one_core": num("cpu_percent"),
-            "plant_round_trip_us": _summary(round_trip), "answers_missing_by_next_tick": late,
-            "plant_missed_ticks": sched.missed_total, "final_x": x,
+            "plant_round_trip_us": _summary(plant.round_trip),
+            "answers_missing_by_next_tick": plant.late,
+            "plant_missed_ticks": plant.missed, "final_x": plant.x,
             "rejected": stats.get("rejected"), "realtime": rtline}
 
 
