@@ -842,6 +842,13 @@ class Recorder:
         finally:
             self.rx_cpu_s = time.thread_time() - cpu0
 
+    def _rx_error(self, exc: BaseException) -> None:
+        """Count a receive error, say so at 1, 10, 100 and every 1000th, back off 10 ms."""
+        self.rx_errors += 1
+        if self.rx_errors in (1, 10, 100) or self.rx_errors % 1000 == 0:
+            print(f"otsm-trace record: receive error ({self.rx_errors}): {exc}", file=sys.stderr)
+        time.sleep(0.01)
+
     def _rx_body(self, recv: Any, put: Any, qsize: Any, cap: int, stop: threading.Event
                  ) -> None:
         batch = getattr(self.source, "recv_batch", None)
@@ -852,11 +859,7 @@ class Recorder:
             try:
                 item = recv(0.1)
             except (can.CanError, OSError) as exc:
-                self.rx_errors += 1
-                if self.rx_errors in (1, 10, 100) or self.rx_errors % 1000 == 0:
-                    print(f"otsm-trace record: receive error ({self.rx_errors}): {exc}",
-                          file=sys.stderr)
-                time.sleep(0.01)
+                self._rx_error(exc)
                 continue
             if item is None:
                 continue
@@ -877,11 +880,7 @@ class Recorder:
             try:
                 items = batch(0.1)
             except (can.CanError, OSError) as exc:
-                self.rx_errors += 1
-                if self.rx_errors in (1, 10, 100) or self.rx_errors % 1000 == 0:
-                    print(f"otsm-trace record: receive error ({self.rx_errors}): {exc}",
-                          file=sys.stderr)
-                sleep(0.01)
+                self._rx_error(exc)
                 continue
             if not items:
                 continue
