@@ -10,6 +10,7 @@ frames). Recorder and report use the same gate, so the trace's ``/can/rejected``
 from __future__ import annotations
 
 import base64
+import json
 from collections.abc import Iterator
 from typing import Any
 
@@ -93,3 +94,27 @@ def iter_raw(reader: Any) -> Iterator[tuple[int, can.Message]]:
     loads = json.loads
     for m in reader.messages((TOPIC_RAW,)):
         yield m.log_time, message_from_raw(loads(m.data), m.log_time)
+
+
+def recorded_sections(metadata: dict[str, dict[str, str]]) -> Iterator[tuple[str, dict, str]]:
+    """(``"plant"`` | ``"controller"``, resolved config dict, source path) for every config the
+    recorder stored in the trace's metadata (``config/...`` records; a scenario gives both
+    sections), in metadata-name order. Unreadable records are skipped."""
+    for name, rec in sorted(metadata.items()):
+        if not name.startswith("config/"):
+            continue
+        try:
+            resolved = json.loads(rec.get("resolved_json", "{}"))
+        except ValueError:
+            continue
+        kind = rec.get("kind")
+        if kind == "scenario":
+            parts = [("plant", resolved.get("plant") or {}),
+                     ("controller", resolved.get("controller") or {})]
+        elif kind in ("plant", "controller"):
+            parts = [(kind, resolved)]
+        else:
+            parts = []
+        for section, d in parts:
+            if d:
+                yield section, d, rec.get("path", "")

@@ -6,7 +6,6 @@ JSON paths never load it.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +13,7 @@ import numpy as np
 
 from otsm_rt.codec import MsgType
 from otsm_tools.mcap_io import TraceReader
-from otsm_tools.trace_frames import Gate, iter_raw
+from otsm_tools.trace_frames import Gate, iter_raw, recorded_sections
 
 NS = 1_000_000_000
 
@@ -102,19 +101,11 @@ def _controller_cfg(metadata: dict[str, dict[str, str]], node: int) -> Any:
     """The controller config recorded for ``node`` (scenario or controller file), else None."""
     from otsm_rt import config
 
-    for name, rec in sorted(metadata.items()):
-        if not name.startswith("config/"):
+    for section, d, path in recorded_sections(metadata):
+        if section != "controller":
             continue
         try:
-            resolved = json.loads(rec.get("resolved_json", "{}"))
-        except ValueError:
-            continue
-        d = resolved.get("controller") if rec.get("kind") == "scenario" else (
-            resolved if rec.get("kind") == "controller" else None)
-        if not d:
-            continue
-        try:
-            cfg = config.controller_config_from_dict(d, rec.get("path"))
+            cfg = config.controller_config_from_dict(d, path or None)
         except config.ConfigError:
             continue
         if cfg.node_id == node:

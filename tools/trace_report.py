@@ -41,7 +41,7 @@ import numpy as np
 from otsm_rt import codec
 from otsm_rt.codec import MsgType
 from otsm_tools.mcap_io import TraceReader
-from otsm_tools.trace_frames import Gate, iter_raw
+from otsm_tools.trace_frames import Gate, iter_raw, recorded_sections
 from otsm_tools.trace_schemas import TOPIC_SUFFIX, enum_name
 
 QUANTILES = (("p50", 50.0), ("p90", 90.0), ("p99", 99.0), ("p999", 99.9))
@@ -96,25 +96,11 @@ def _nominal_periods(metadata: dict[str, dict[str, str]]) -> dict[int, float]:
     """Encoder period per axis (s) from the recorded configs: the plant's, else the controller's."""
     out: dict[int, float] = {}
     ctrl: dict[int, float] = {}
-    for name, rec in metadata.items():
-        if not name.startswith("config/"):
-            continue
-        try:
-            resolved = json.loads(rec.get("resolved_json", "{}"))
-        except ValueError:
-            continue
-        kind = rec.get("kind")
-        parts = []
-        if kind == "scenario":
-            parts = [("plant", resolved.get("plant") or {}),
-                     ("controller", resolved.get("controller") or {})]
-        elif kind in ("plant", "controller"):
-            parts = [(kind, resolved)]
-        for k, d in parts:
-            node = (d.get("axis") or {}).get("node_id", 0)
-            pu = d.get("period_us")
-            if isinstance(pu, int | float) and pu > 0:
-                (out if k == "plant" else ctrl).setdefault(int(node), pu * 1e-6)
+    for k, d, _ in recorded_sections(metadata):
+        node = (d.get("axis") or {}).get("node_id", 0)
+        pu = d.get("period_us")
+        if isinstance(pu, int | float) and pu > 0:
+            (out if k == "plant" else ctrl).setdefault(int(node), pu * 1e-6)
     for n, p in ctrl.items():
         out.setdefault(n, p)
     return out
