@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 
 import pytest
 
@@ -11,20 +10,11 @@ VCAN_CHANNEL = os.environ.get("OTSM_VCAN_CHANNEL", "vcan0")
 
 
 def vcan_available(channel: str = VCAN_CHANNEL) -> str | None:
-    """Return None if a SocketCAN socket can be bound to *channel*, else the reason why not."""
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no AF_CAN"
-    try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-    except OSError as exc:
-        return f"AF_CAN socket failed ({exc}); the kernel has no CAN support"
-    try:
-        s.bind((channel,))
-    except OSError as exc:
-        return f"cannot bind {channel} ({exc}); run `otsm-vcan up` or use tools/uml_run.py"
-    finally:
-        s.close()
-    return None
+    """None if a SocketCAN socket binds to *channel* (link up), else why not: the same probe
+    otsm-vcan, the bench and tools/run-tests use."""
+    from otsm_tools.vcan import vcan_reason
+
+    return vcan_reason(channel)
 
 
 _VCAN_REASON: list[str | None] = []
