@@ -205,11 +205,8 @@ def run_in_uml(args: argparse.Namespace, argv: list[str], why: str) -> int:
     # The run dir must be a host directory the guest sees: the guest's /tmp, /run and /dev/shm
     # are its own tmpfs, so a run dir below them is created here and shared explicitly (else
     # the trace, logs and plots would vanish with the guest).
-    out = (args.out or default_out()).resolve()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        _say(f"otsm-bench: --out {out}: cannot create it: {exc.strerror or exc}")
+    out = make_run_dir(args)
+    if out is None:
         return EXIT_USAGE
     inner = [sys.executable, "-m", "otsm_tools.bench", *argv, "--bus", "socketcan",
              "--out", str(out)]
@@ -244,6 +241,17 @@ def _catch_sigterm() -> Any:
     return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
+def make_run_dir(args: argparse.Namespace) -> Path | None:
+    """The absolute run dir (``--out`` or ``out/bench-<time>``), created; None (said) if not."""
+    out = (args.out or default_out()).resolve()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _say(f"otsm-bench: --out {out}: cannot create it: {exc.strerror or exc}")
+        return None
+    return out
+
+
 def default_out() -> Path:
     return Path("out") / time.strftime("bench-%Y%m%d-%H%M%S")
 
@@ -272,11 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     if mode == "uml":
         return run_in_uml(args, argv, why)
     machine = os.environ.get("OTSM_BENCH_MACHINE") or ("host" if mode == "virtual" else "native")
-    out = (args.out or default_out()).resolve()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        _say(f"otsm-bench: --out {out}: cannot create it: {exc.strerror or exc}")
+    out = make_run_dir(args)
+    if out is None:
         return EXIT_USAGE
     if not args.json:
         _say(f"otsm-bench: {why}; machine: {machine}; run dir {out}")
