@@ -12,7 +12,7 @@ VCAN_CHANNEL = os.environ.get("OTSM_VCAN_CHANNEL", "vcan0")
 def vcan_available(channel: str = VCAN_CHANNEL) -> str | None:
     """None if a SocketCAN socket binds to *channel* (link up), else why not: the same probe
     otsm-vcan, the bench and tools/run-tests use."""
-    from otsm_tools.vcan import vcan_reason
+    from otsm_tools.testbed.vcan import vcan_reason
 
     return vcan_reason(channel)
 

@@ -1,7 +1,7 @@
 """Shared machinery of the SocketCAN integration tests (tests/test_integration_vcan.py).
 
 The processes are the shipped ones (``otsm-controller``, ``otsm-plant``, ``otsm-trace record``)
-started the way ``otsm-bench`` starts them (:mod:`otsm_tools.bench`, :mod:`otsm_tools.procs`:
+started the way ``otsm-bench`` starts them (:mod:`otsm_tools.bench`, :mod:`otsm_tools.bench.procs`:
 own sd_notify socket each, READY=1 awaited). Everything a test asserts comes from what was on the
 bus -- the MCAP trace the recorder wrote (its ``/can/raw`` channel, decoded here again with
 :func:`otsm_rt.codec.decode`) -- and from the processes' own final ``event=stats`` lines.
@@ -39,11 +39,11 @@ import can
 from otsm_rt import codec
 from otsm_rt.codec import DecodeError, MsgType
 from otsm_rt.config import Scenario, load_scenario
-from otsm_tools.bench import build_parser as bench_parser
-from otsm_tools.bench import last_event, run_processes, write_configs
-from otsm_tools.mcap_io import ReadStatus, TraceReader
-from otsm_tools.procs import Child, wait_ready
-from otsm_tools.trace_frames import iter_raw
+from otsm_tools.bench.cli import build_parser as bench_parser
+from otsm_tools.bench.cli import last_event, run_processes, write_configs
+from otsm_tools.bench.procs import Child, wait_ready
+from otsm_tools.trace.frames import iter_raw
+from otsm_tools.trace.mcap_io import ReadStatus, TraceReader
 
 CHANNEL = os.environ.get("OTSM_VCAN_CHANNEL", "vcan0")
 NODE = 0

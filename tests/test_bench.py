@@ -27,8 +27,11 @@ from hypothesis import strategies as st
 
 from otsm_rt.config import load_scenario
 from otsm_rt.log import format_fields
-from otsm_tools import bench, bench_report, bench_virtual, procs
-from otsm_tools.bench import (
+from otsm_tools.bench import cli as bench
+from otsm_tools.bench import procs
+from otsm_tools.bench import report as bench_report
+from otsm_tools.bench import virtual as bench_virtual
+from otsm_tools.bench.cli import (
     COMMAND_TIMEOUT_KEY,
     EXIT_OK,
     EXIT_RUN_FAILED,
@@ -40,7 +43,7 @@ from otsm_tools.bench import (
     last_event,
     parse_logfmt,
 )
-from otsm_tools.procs import Child, wait_ready
+from otsm_tools.bench.procs import Child, wait_ready
 
 REPO = Path(__file__).resolve().parent.parent
 DIST_KEYS = ("p50", "p99", "p999", "max")
@@ -343,7 +346,7 @@ def test_build_report_fails_a_run_whose_controller_latched_a_fault(tmp_path: Pat
 @pytest.fixture
 def nothing_starts(monkeypatch):
     """Fail the test if the bench boots a guest, starts a process or runs the virtual bench."""
-    from otsm_tools import uml_run
+    from otsm_tools.testbed import uml as uml_run
 
     def boom(*a, **k):
         raise AssertionError("bad input must be refused before anything starts")
@@ -394,7 +397,7 @@ def test_bad_scenario_file_is_named_with_its_path(tmp_path: Path, nothing_starts
 
 
 def test_socketcan_on_an_unusable_channel_exits_2(monkeypatch, nothing_starts, capsys) -> None:
-    from otsm_tools import vcan
+    from otsm_tools.testbed import vcan
 
     monkeypatch.setattr(vcan, "vcan_reason", lambda ch: f"cannot bind {ch}")
     assert bench.main(["--bus", "socketcan", "--channel", "vcan7"]) == EXIT_USAGE
@@ -408,7 +411,7 @@ def _args(*argv: str):
 
 
 def test_decide_bus(monkeypatch) -> None:
-    from otsm_tools import vcan
+    from otsm_tools.testbed import vcan
 
     calls: list[str] = []
 
@@ -442,7 +445,7 @@ def test_decide_bus(monkeypatch) -> None:
 def test_decide_bus_brings_up_vcan_on_a_kernel_with_can(monkeypatch) -> None:
     """A normal Linux box (kernel has CAN, vcan0 not up): otsm-vcan up, never the guest; when
     that is not permitted, a clear error naming the way out, exit path not the guest."""
-    from otsm_tools import vcan
+    from otsm_tools.testbed import vcan
 
     monkeypatch.setattr(vcan, "vcan_reason", lambda ch: f"cannot bind {ch}")
     monkeypatch.setattr(vcan, "kernel_has_can", lambda: True)
@@ -458,7 +461,8 @@ def test_decide_bus_brings_up_vcan_on_a_kernel_with_can(monkeypatch) -> None:
 def test_uml_hand_off_runs_on_a_host_run_dir_shared_with_the_guest(tmp_path: Path,
                                                                    monkeypatch) -> None:
     """A run dir under /tmp would otherwise be the guest's own tmpfs and vanish with it."""
-    from otsm_tools import uml_run, vcan
+    from otsm_tools.testbed import uml as uml_run
+    from otsm_tools.testbed import vcan
 
     seen: dict = {}
 
@@ -490,7 +494,8 @@ def test_uml_hand_off_runs_on_a_host_run_dir_shared_with_the_guest(tmp_path: Pat
 ])
 def test_guest_problems_are_clear_messages_not_tracebacks(exc: str, code: int, tmp_path: Path,
                                                           monkeypatch, capsys) -> None:
-    from otsm_tools import uml_run, vcan
+    from otsm_tools.testbed import uml as uml_run
+    from otsm_tools.testbed import vcan
 
     def fail(*a, **k):
         raise getattr(uml_run, exc)("the reason, with what to do about it")
@@ -733,7 +738,7 @@ CALM = ("--set", "controller.watchdog.feedback_timeout_periods=100",
 
 
 def _check_trace(mcap: Path, report: dict) -> None:
-    from otsm_tools import trace_plot
+    from otsm_tools.trace import plot as trace_plot
 
     run = trace_plot.load_run(mcap, FRICTION.controller.node_id, progress=False)
     assert run["enc_t"].size >= report["encoder_frames"] > 0
@@ -821,7 +826,7 @@ def test_sigterm_to_the_bench_stops_every_child(tmp_path: Path) -> None:
     assert stopped.get("reason") == "signal"
     assert stopped.get("safe_command_confirmed") == "true"
     assert last_event(tmp_path / "plant.log", "stats")  # the plant stopped cleanly too
-    from otsm_tools import trace_plot
+    from otsm_tools.trace import plot as trace_plot
 
     run = trace_plot.load_run(tmp_path / "run.mcap", FRICTION.controller.node_id,
                               progress=False)

@@ -644,7 +644,7 @@ def test_closed_loop_with_the_controller_reproduces_the_offline_simulation(bench
     put them ~1e-3 apart), and the run settles like the simulation."""
     from otsm_rt.config import load_scenario
     from otsm_rt.controller import ControllerCore
-    from otsm_rt.sim import settling_time, simulate
+    from otsm_tools.sim.engine import settling_time, simulate
 
     sc = load_scenario("harmonic")
     sim = simulate(sc, duration_s=1.5)

@@ -20,9 +20,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _load_fuzzer():
-    """bench/fuzz_codec.py is the one fuzzer implementation; the test runs it with 100k frames."""
+    """benchmarks/fuzz_codec.py is the one fuzzer implementation; the test runs it with 100k frames."""
     name = "otsm_bench_fuzz_codec"
-    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / "fuzz_codec.py")
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / "fuzz_codec.py")
     mod = importlib.util.module_from_spec(spec)
     sys.modules[name] = mod  # dataclasses look their module up here
     spec.loader.exec_module(mod)

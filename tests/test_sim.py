@@ -1,4 +1,4 @@
-"""Closed-loop behaviour of the offline simulator (otsm_rt.sim).
+"""Closed-loop behaviour of the offline simulator (otsm_tools.sim.engine).
 
 Reference example (paper): m = 0.1, U = 1, start (-1, 0), 1 kHz forward Euler.  Time-optimal
 settling from rest: T = 2*sqrt(m*|x1(0)|/U) = 0.632 s.
@@ -15,7 +15,7 @@ import pytest
 
 from otsm_rt.config import load_scenario
 from otsm_rt.laws import Regime
-from otsm_rt.sim import (
+from otsm_tools.sim.engine import (
     METRIC_KEYS,
     batch_metrics,
     metrics,

@@ -8,8 +8,8 @@ import math
 import pytest
 
 from otsm_rt.config import list_scenarios
-from otsm_rt.sim import METRIC_KEYS
-from otsm_rt.sim_cli import main
+from otsm_tools.sim.cli import main
+from otsm_tools.sim.engine import METRIC_KEYS
 
 T_OPT = 2 * math.sqrt(0.1 * 1.0 / 1.0)
 

@@ -23,7 +23,7 @@ import yaml
 
 from otsm_rt import rt
 from otsm_rt.sdnotify import Notifier
-from otsm_tools import install_units
+from otsm_tools.deploy import units as install_units
 
 REPO = Path(__file__).resolve().parent.parent
 UNITS = REPO / "systemd"
@@ -310,7 +310,7 @@ def test_default_scenario_exists():
                             "--interface", "socketcan"]),
     ("plant_emulator.cli", ["--config", "/etc/otsm/plant.yaml", "--scenario", "friction",
                             "--channel", "vcan0"]),
-    ("otsm_tools.trace", ["record", "--channel", "vcan0", "--out", "/x/trace.mcap"]),
+    ("otsm_tools.trace.cli", ["record", "--channel", "vcan0", "--out", "/x/trace.mcap"]),
 ])
 def test_the_clis_accept_the_command_lines_the_units_run(module, argv):
     """Parse the units' ExecStart= arguments with each CLI's real argparse parser."""

@@ -21,10 +21,10 @@ from test_trace_helpers import NS, T0_NS, closed_loop, write_trace
 
 from otsm_rt import codec, laws
 from otsm_rt.codec import AliveCounter, MsgType
-from otsm_tools import trace
-from otsm_tools.mcap_io import TraceReader
-from otsm_tools.trace_record import BusSource, Recorder, load_config_file
-from otsm_tools.trace_report import report_dict
+from otsm_tools.trace import cli as trace
+from otsm_tools.trace.mcap_io import TraceReader
+from otsm_tools.trace.record import BusSource, Recorder, load_config_file
+from otsm_tools.trace.report import report_dict
 
 
 def chan() -> str:

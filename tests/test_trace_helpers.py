@@ -10,8 +10,8 @@ import can
 
 from otsm_rt import codec
 from otsm_rt.codec import AliveCounter
-from otsm_tools.mcap_io import TraceWriter
-from otsm_tools.trace_record import (
+from otsm_tools.trace.mcap_io import TraceWriter
+from otsm_tools.trace.record import (
     FrameRecorder,
     LoadedConfig,
     models_from_configs,
@@ -72,7 +72,7 @@ def make_reference_fixtures(out_dir: Path) -> None:
     from mcap.records import Chunk
     from mcap.stream_reader import StreamReader
 
-    from otsm_tools.trace_record import load_config_file
+    from otsm_tools.trace.record import load_config_file
 
     frames = closed_loop(0.15, harmonic=0.5)
     t_end = frames[-1][0]

@@ -22,10 +22,10 @@ from test_trace_helpers import NS, T0_NS, closed_loop, write_trace
 
 from otsm_rt import codec
 from otsm_rt.codec import AliveCounter
-from otsm_tools import trace
-from otsm_tools.trace_busload import _crc15_bitwise, frame_bits, max_stuff_bits, nominal_bits
-from otsm_tools.trace_replay import load_frames, parse_ids, replay
-from otsm_tools.trace_report import report_dict
+from otsm_tools.trace import cli as trace
+from otsm_tools.trace.busload import _crc15_bitwise, frame_bits, max_stuff_bits, nominal_bits
+from otsm_tools.trace.replay import load_frames, parse_ids, replay
+from otsm_tools.trace.report import report_dict
 
 
 def chan() -> str:
@@ -198,7 +198,7 @@ def test_export_candump_and_csv(tmp_path: Path, capsys) -> None:
 
 
 def test_paper_plots_from_a_run(tmp_path: Path) -> None:
-    from otsm_tools.trace_record import load_config_file
+    from otsm_tools.trace.record import load_config_file
 
     cfg = tmp_path / "controller.yaml"
     cfg.write_text("axis: {node_id: 0}\nmass: 0.1\nforce_bound: 1.0\nlaw: {kind: otsm, "
@@ -304,7 +304,7 @@ def test_socketcan_recorder_kernel_timestamps_and_drop_counter(tmp_path: Path) -
     """On vcan0: exact counts, kernel (SO_TIMESTAMPNS) stamps, SO_RXQ_OVFL counter at 0."""
     from conftest import VCAN_CHANNEL
 
-    from otsm_tools.trace_record import Recorder, SocketcanSource, open_source
+    from otsm_tools.trace.record import Recorder, SocketcanSource, open_source
 
     bus, source = open_source("socketcan", VCAN_CHANNEL, "software")
     assert isinstance(source, SocketcanSource) and source.drop_counter
@@ -339,7 +339,7 @@ def test_socketcan_recorder_kernel_timestamps_and_drop_counter(tmp_path: Path) -
     rep = report_dict(out)
     assert rep["frames"]["total"] == len(sent) and rep["rejected_frames"] == {}
     assert rep["reaction_latency_us"]["count"] == 500
-    from otsm_tools.mcap_io import TraceReader
+    from otsm_tools.trace.mcap_io import TraceReader
 
     times = [m.log_time for m in TraceReader(out).messages(("/can/raw",))]
     assert times == sorted(times)
@@ -370,7 +370,7 @@ def test_gate_judges_like_the_codec_and_the_validator() -> None:
     """Random frames: the gate's decode verdict is the codec's, its sequence verdict the
     RxValidator's (what the controller would count)."""
     from otsm_rt.validate import RxValidator
-    from otsm_tools.trace_frames import Gate
+    from otsm_tools.trace.frames import Gate
 
     rnd = random.Random(11)
     gate = Gate()
@@ -409,8 +409,8 @@ def test_gate_judges_like_the_codec_and_the_validator() -> None:
 def test_scenario_config_sets_the_derived_law_and_metadata(tmp_path: Path) -> None:
     from otsm_rt.config import scenario_path
     from otsm_rt.laws import OtsmLaw
-    from otsm_tools.mcap_io import TraceReader
-    from otsm_tools.trace_record import (
+    from otsm_tools.trace.mcap_io import TraceReader
+    from otsm_tools.trace.record import (
         RecordConfigError,
         load_config_file,
         models_from_configs,
@@ -432,8 +432,8 @@ def test_scenario_config_sets_the_derived_law_and_metadata(tmp_path: Path) -> No
 
 
 def test_write_error_mid_run_stops_cleanly_and_keeps_the_chunks(tmp_path: Path) -> None:
-    from otsm_tools.mcap_io import TraceReader
-    from otsm_tools.trace_record import Recorder, SelfTestSource
+    from otsm_tools.trace.mcap_io import TraceReader
+    from otsm_tools.trace.record import Recorder, SelfTestSource
 
     out = tmp_path / "full-disk.mcap"
     rec = Recorder(out, source=SelfTestSource(50_000, count=20_000), chunk_size=4096)
@@ -459,7 +459,7 @@ def test_write_error_mid_run_stops_cleanly_and_keeps_the_chunks(tmp_path: Path) 
 def test_hardware_timestamps_fall_back_to_software_on_vcan(tmp_path: Path) -> None:
     from conftest import VCAN_CHANNEL
 
-    from otsm_tools.trace_record import open_source
+    from otsm_tools.trace.record import open_source
 
     bus, source = open_source("socketcan", VCAN_CHANNEL, "hardware")
     try:

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from otsm_tools import uml_run
-from otsm_tools.uml_run import GuestError, UmlUnavailable, run_guest, run_in_guest
+from otsm_tools.testbed import uml as uml_run
+from otsm_tools.testbed.uml import GuestError, UmlUnavailable, run_guest, run_in_guest
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNNER = ROOT / "tools" / "uml_run.py"

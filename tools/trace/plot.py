@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 
 from otsm_rt.codec import MsgType
-from otsm_tools.mcap_io import TraceReader
-from otsm_tools.trace_frames import Gate, iter_raw, recorded_sections
+from otsm_tools.trace.frames import Gate, iter_raw, recorded_sections
+from otsm_tools.trace.mcap_io import TraceReader
 
 NS = 1_000_000_000
 
@@ -58,7 +58,7 @@ def _hist(plt: Any, values: np.ndarray, title: str, xlabel: str, path: Path,
 
 def report_plots(rep: dict[str, Any], out_dir: str | Path) -> list[Path]:
     """Latency and period histograms (log counts) and latency over time, from
-    :func:`otsm_tools.trace_report.report_dict` called with ``keep_series=True``."""
+    :func:`otsm_tools.trace.report.report_dict` called with ``keep_series=True``."""
     plt = _mpl()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

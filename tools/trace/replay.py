@@ -20,9 +20,9 @@ from typing import Any
 import can
 import numpy as np
 
-from otsm_tools.mcap_io import TraceReader
-from otsm_tools.trace_frames import iter_raw
-from otsm_tools.trace_report import summarize
+from otsm_tools.trace.frames import iter_raw
+from otsm_tools.trace.mcap_io import TraceReader
+from otsm_tools.trace.report import summarize
 
 NS = 1_000_000_000
 

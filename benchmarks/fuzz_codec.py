@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Fuzz the wire format: random frames into codec.decode and RxValidator.
 
-    python bench/fuzz_codec.py [--frames 2000000] [--seed 1]
+    python benchmarks/fuzz_codec.py [--frames 2000000] [--seed 1]
 
 Frame mix (seeded, reproducible): fully random frames (ids, flags, DLC, lengths), defined ids
 with random bytes, valid frames with 1..3 flipped bits, valid frames with heavier corruption

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Wire-format speed: microseconds per encode / decode / validator check, per message type.
 
-    python bench/bench_codec.py [--number 100000] [--repeat 7] [--cantools]
+    python benchmarks/bench_codec.py [--number 100000] [--repeat 7] [--cantools]
 
 Prints the best of --repeat runs (the least disturbed by other load; this is a noisy 2-core
 machine) and the median. --cantools adds cantools' encode/decode of the same frames for

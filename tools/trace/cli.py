@@ -4,9 +4,9 @@ Subcommands (``otsm-trace <cmd> --help`` for the options):
 
 * ``record``  every frame on the bus -> MCAP (``/can/raw``, decoded ``/axisN/...`` channels with
   derived fields, ``/can/rejected``, ``/log`` in foxglove.Log form, metadata) -- see
-  :mod:`otsm_tools.trace_record`;
+  :mod:`otsm_tools.trace.record`;
 * ``report``  reaction latency, encoder period jitter, missed periods, rejects, bus load, the
-  nodes' own counters; ``--json``, ``--plot DIR`` -- see :mod:`otsm_tools.trace_report`;
+  nodes' own counters; ``--json``, ``--plot DIR`` -- see :mod:`otsm_tools.trace.report`;
 * ``plot``    the paper's phase portrait and time series from a run;
 * ``replay``  recorded frames back onto a bus with their original relative timing;
 * ``info``    channels, counts, duration, metadata; ``export`` csv or candump log.
@@ -26,7 +26,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any
 
-from otsm_tools.mcap_io import DEFAULT_CHUNK_SIZE, TraceError, TraceReader
+from otsm_tools.trace.mcap_io import DEFAULT_CHUNK_SIZE, TraceError, TraceReader
 
 PROG = "otsm-trace"
 
@@ -43,7 +43,7 @@ def _progress(args: argparse.Namespace) -> bool | None:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from otsm_tools import trace_record as tr
+    from otsm_tools.trace import record as tr
 
     try:
         meta = tr.parse_meta(args.meta or [])
@@ -124,7 +124,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from otsm_tools.trace_report import format_text, report_dict, to_json
+    from otsm_tools.trace.report import format_text, report_dict, to_json
 
     if not args.bitrate > 0:
         _err(f"--bitrate must be > 0, got {args.bitrate}")
@@ -132,7 +132,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     rep = report_dict(args.trace, bitrate=args.bitrate, progress=_progress(args),
                       keep_series=bool(args.plot))
     if args.plot:
-        from otsm_tools.trace_plot import report_plots
+        from otsm_tools.trace.plot import report_plots
 
         paths = report_plots(rep, args.plot)
         rep["plots"] = [str(p) for p in paths]
@@ -146,7 +146,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from otsm_tools.trace_plot import paper_plots
+    from otsm_tools.trace.plot import paper_plots
 
     try:
         paths = paper_plots(args.trace, args.out, node=args.node, alpha=args.alpha,
@@ -161,7 +161,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from otsm_rt.bus import BusOpenError
-    from otsm_tools.trace_replay import run_replay
+    from otsm_tools.trace.replay import run_replay
 
     if not args.speed > 0:
         _err(f"--speed must be > 0, got {args.speed}")
@@ -279,7 +279,7 @@ def candump_line(t_ns: int, channel: str, msg: Any) -> str:
 def export(path: str, fmt: str, out: IO[str], topic: str | None = None,
            channel: str | None = None, progress: bool | None = None) -> int:
     """Write ``path`` as csv or candump to ``out``; returns the number of rows/lines."""
-    from otsm_tools.trace_frames import Gate, iter_raw
+    from otsm_tools.trace.frames import Gate, iter_raw
 
     reader = TraceReader(path, progress=progress)
     n = 0

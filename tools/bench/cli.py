@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from otsm_rt.log import parse_fields as parse_logfmt
-from otsm_tools.procs import Child, wait_ready
+from otsm_tools.bench.procs import Child, wait_ready
 
 EXIT_OK = 0
 EXIT_RUN_FAILED = 1
@@ -175,7 +175,7 @@ def decide_bus(args: argparse.Namespace) -> tuple[str, str]:
     """Return (mode, why): mode is socketcan | uml | virtual."""
     if args.bus == "virtual":
         return "virtual", "asked for --bus virtual (in-process python-can virtual bus)"
-    from otsm_tools.vcan import vcan_reason
+    from otsm_tools.testbed.vcan import vcan_reason
 
     reason = vcan_reason(args.channel)
     if args.bus == "socketcan":
@@ -186,7 +186,7 @@ def decide_bus(args: argparse.Namespace) -> tuple[str, str]:
         return "uml", "asked for --bus uml"
     if reason is None:
         return "socketcan", f"native SocketCAN on {args.channel}"
-    from otsm_tools.vcan import cmd_up, kernel_has_can
+    from otsm_tools.testbed.vcan import cmd_up, kernel_has_can
 
     if kernel_has_can() and args.channel.startswith("vcan"):
         # A normal Linux box: the kernel has CAN, vcan0 just is not up yet. Bring it up (root)
@@ -199,7 +199,7 @@ def decide_bus(args: argparse.Namespace) -> tuple[str, str]:
 
 
 def run_in_uml(args: argparse.Namespace, argv: list[str], why: str) -> int:
-    from otsm_tools.uml_run import GuestError, UmlError, UmlUnavailable, run_in_guest
+    from otsm_tools.testbed.uml import GuestError, UmlError, UmlUnavailable, run_in_guest
 
     _say(f"otsm-bench: {why}")
     # The run dir must be a host directory the guest sees: the guest's /tmp, /run and /dev/shm
@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     previous = _catch_sigterm()
     try:
         if mode == "virtual":
-            from otsm_tools.bench_virtual import run_virtual
+            from otsm_tools.bench.virtual import run_virtual
 
             run = run_virtual(args, scenario, out)
         else:
@@ -338,7 +338,7 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
     *relax* (a reason) raises both watchdog timeouts as ``--bus virtual`` does — used in the UML
     guest, whose one CPU stalls for tens of ms under host load — and the report lists it.
     """
-    from otsm_tools.bench_virtual import relax_timeouts
+    from otsm_tools.bench.virtual import relax_timeouts
 
     cpath, ppath = write_configs(scenario, out, args.channel, "socketcan")
     configs = child_configs(args, cpath, ppath)
@@ -412,7 +412,7 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
 
 def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[str, Any],
                  mode: str, machine: str) -> dict[str, Any]:
-    from otsm_tools.bench_report import trace_metrics
+    from otsm_tools.bench.report import trace_metrics
 
     mcap: Path = run["mcap"]
     errors = list(run["errors"])

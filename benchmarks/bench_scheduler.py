@@ -7,7 +7,7 @@ each only if permitted; the report line says what was obtained), and prints late
 p50/p90/p99/p99.9/max and the number of missed periods. ``--work-us`` busy-waits inside each
 tick to emulate the loop body. No pass/fail: timing depends on the machine and its load.
 
-    .venv/bin/python bench/bench_scheduler.py --seconds 10
+    .venv/bin/python benchmarks/bench_scheduler.py --seconds 10
 """
 
 from __future__ import annotations

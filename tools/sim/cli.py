@@ -155,7 +155,7 @@ def _check_tol(tol: float) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from otsm_rt import config
-    from otsm_rt.sim import metrics, simulate
+    from otsm_tools.sim.engine import metrics, simulate
 
     _check_tol(args.tol)
     names: list[str] = []
@@ -190,9 +190,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _plots_run(outdir: Path, runs: Sequence[tuple[Any, Any, dict[str, Any]]]) -> list[Path]:
-    from otsm_rt import plots
     from otsm_rt.laws import make_law
-    from otsm_rt.sim import simulate
+    from otsm_tools.sim import plots
+    from otsm_tools.sim.engine import simulate
 
     written = []
     # Fig. 2: unperturbed, from (-1, 0), alpha in {0.3, 0.5, 0.6}
@@ -227,7 +227,7 @@ def _safe(name: str) -> str:
 
 def _sweep(args: argparse.Namespace) -> int:
     from otsm_rt import config
-    from otsm_rt.sim import batch_metrics, simulate_batch
+    from otsm_tools.sim.engine import batch_metrics, simulate_batch
 
     _check_tol(args.tol)
     if args.alpha is None and args.x0 is None and args.v0 is None:
@@ -257,7 +257,7 @@ def _sweep(args: argparse.Namespace) -> int:
     else:
         print(_table(rows, extra=[k for k in swept if k != "alpha"]))
     if args.plot:
-        from otsm_rt import plots
+        from otsm_tools.sim import plots
 
         key = next((k for k in swept if sizes.get(k)), swept[0])
         values = {"alpha": batch.alpha, "x0": batch.x0, "v0": batch.v0}[key]

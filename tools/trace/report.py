@@ -1,7 +1,7 @@
 """``otsm-trace report``: reaction latency, encoder period jitter, missed periods, rejects, bus load.
 
 Everything is recomputed from ``/can/raw`` (every frame as received, with its kernel receive
-time) through the same gate the controller uses (:class:`otsm_tools.trace_frames.Gate`), so a
+time) through the same gate the controller uses (:class:`otsm_tools.trace.frames.Gate`), so a
 report does not depend on what the recorder derived, and works on any trace with raw frames.
 
 Definitions
@@ -24,7 +24,7 @@ Definitions
     percentiles        linear interpolation between ranks (numpy's default, the same as
                        :func:`otsm_rt.stats.percentile_sorted`), in microseconds.
     bus load           exact bits of each classic frame incl. stuff bits, EOF and intermission
-                       (:mod:`otsm_tools.trace_busload`), over the trace's duration, as % of
+                       (:mod:`otsm_tools.trace.busload`), over the trace's duration, as % of
                        ``bitrate`` (default 1 Mbit/s); ``peak_percent`` over 100 ms windows.
 """
 
@@ -40,9 +40,9 @@ import numpy as np
 
 from otsm_rt import codec
 from otsm_rt.codec import MsgType
-from otsm_tools.mcap_io import TraceReader
-from otsm_tools.trace_frames import Gate, iter_raw, recorded_sections
-from otsm_tools.trace_schemas import TOPIC_SUFFIX, enum_name
+from otsm_tools.trace.frames import Gate, iter_raw, recorded_sections
+from otsm_tools.trace.mcap_io import TraceReader
+from otsm_tools.trace.schemas import TOPIC_SUFFIX, enum_name
 
 QUANTILES = (("p50", 50.0), ("p90", 90.0), ("p99", 99.0), ("p999", 99.9))
 DEFAULT_BITRATE = 1_000_000
@@ -303,7 +303,7 @@ def report_dict(
     per_all = np.concatenate(all_per) if all_per else np.zeros(0)
 
     # ---- bus load
-    from otsm_tools.trace_busload import bus_load, frame_bits
+    from otsm_tools.trace.busload import bus_load, frame_bits
 
     if bl_t:
         bits = frame_bits(np.asarray(bl_id), np.asarray(bl_ext), np.asarray(bl_rtr),

@@ -15,11 +15,11 @@ Two figures, both printed (never asserted):
    SocketCAN and a 1 kHz plant in this process: the daemon's own figures (its final
    ``event=stats`` line: kernel receive timestamp -> command handed to the socket, process CPU)
    plus the plant's round trip. Where the kernel has no CAN, run it in the UML guest:
-   ``python3 tools/uml_run.py -- .venv/bin/python bench/bench_controller.py --channel vcan0``.
+   ``python3 tools/uml_run.py -- .venv/bin/python benchmarks/bench_controller.py --channel vcan0``.
 
 (1) and (2) are *software* figures: no kernel CAN stack is involved.
 
-    python bench/bench_controller.py [--duration 10] [--json] [--rt] [--channel vcan0]
+    python benchmarks/bench_controller.py [--duration 10] [--json] [--rt] [--channel vcan0]
 """
 
 from __future__ import annotations

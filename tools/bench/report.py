@@ -4,7 +4,7 @@ The trace is the record of what really crossed the bus, so the bench judges the 
 not from what the processes say about themselves: settling time and final error from the
 Encoder frames, |u| from the ForceCommand frames, the regime from (s, u) replayed through the
 same :class:`otsm_rt.laws.RegimeTracker` the daemon uses, latency/jitter/rejections from
-:func:`otsm_tools.trace_report.report_dict`.
+:func:`otsm_tools.trace.report.report_dict`.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ def closed_loop_metrics(run: dict[str, Any], scenario: Any, tol: float) -> dict[
     the axis coasting under u = 0 -- with a harmonic or binary perturbation it drifts off, which
     says nothing about the control loop (``open_loop_tail_frames`` counts them).
     """
-    from otsm_rt import laws, sim
+    from otsm_rt import laws
+    from otsm_tools.sim import engine as sim
 
     enc_t = np.asarray(run["enc_t"])
     force = np.asarray(run["force"])
@@ -105,7 +106,8 @@ def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
 
     *timeouts_s* (``{"encoder": s, "command": s}``) adds ``bus_gaps`` (see :func:`bus_gaps`).
     """
-    from otsm_tools import trace_plot, trace_report
+    from otsm_tools.trace import plot as trace_plot
+    from otsm_tools.trace import report as trace_report
 
     rep = trace_report.report_dict(mcap, keep_series=plot_dir is not None, progress=False)
     run = trace_plot.load_run(mcap, scenario.controller.node_id, progress=False)

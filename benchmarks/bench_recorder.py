@@ -13,7 +13,7 @@ Modes (default: all that can run here):
                  (the sender shares the GIL, so this is pessimistic).
 * ``vcan``       a recorder process on SocketCAN vcan0 and a separate paced sender process
                  (only where the kernel has vcan; run it in the UML guest with
-                 ``python tools/uml_run.py -- .venv/bin/python bench/bench_recorder.py --mode vcan``).
+                 ``python tools/uml_run.py -- .venv/bin/python benchmarks/bench_recorder.py --mode vcan``).
 
 Prints figures; never asserts timing. ``--json`` for machines.
 """
@@ -58,8 +58,8 @@ def _frames(n: int, node: int = 0) -> list[can.Message]:
 
 
 def bench_writepath(n: int, tmp: Path) -> dict:
-    from otsm_tools.mcap_io import TraceWriter
-    from otsm_tools.trace_record import FrameRecorder
+    from otsm_tools.trace.mcap_io import TraceWriter
+    from otsm_tools.trace.record import FrameRecorder
 
     msgs = _frames(n)
     w = TraceWriter(tmp / "writepath.mcap")
@@ -131,7 +131,7 @@ def _paced_send(bus: can.BusABC, msgs: list[can.Message], rate: float,
 
 
 def bench_virtual(rate: float, duration: float, tmp: Path) -> dict:
-    from otsm_tools.trace_record import BusSource, Recorder
+    from otsm_tools.trace.record import BusSource, Recorder
 
     ch = f"bench-{os.getpid()}"
     rx = can.Bus(interface="virtual", channel=ch, receive_own_messages=False)

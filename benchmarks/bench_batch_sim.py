@@ -14,7 +14,7 @@ perturbation, encoder, plant, metrics), and the subset's metrics are checked aga
 batch rows.  Each figure is the best of ``--repeat`` interleaved runs (the host is shared and
 noisy).  Figures only, no thresholds.
 
-    .venv/bin/python bench/bench_batch_sim.py [--n 10000] [--steps 3000] [--scenario none]
+    .venv/bin/python benchmarks/bench_batch_sim.py [--n 10000] [--steps 3000] [--scenario none]
                                               [--sweep x0|alpha] [--subset 20] [--repeat 3]
 """
 
@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from otsm_rt.config import load_scenario  # noqa: E402
-from otsm_rt.sim import (  # noqa: E402
+from otsm_tools.sim.engine import (  # noqa: E402
     batch_metrics,
     metrics,
     simulate,

@@ -67,7 +67,7 @@ def relax_timeouts(args: argparse.Namespace, ccfg: Any, pcfg: Any,
     Kept as configured with ``--strict-timeouts``, when the key was set explicitly (``--set``
     or a child's ``--set``), or when it is already at least that long.
     """
-    from otsm_tools.bench import COMMAND_TIMEOUT_KEY, FEEDBACK_TIMEOUT_KEY
+    from otsm_tools.bench.cli import COMMAND_TIMEOUT_KEY, FEEDBACK_TIMEOUT_KEY
 
     relaxed: dict[str, Any] = {}
     if args.strict_timeouts:
@@ -144,8 +144,8 @@ def run_virtual(args: argparse.Namespace, scenario: Any, out: Path) -> dict[str,
     from otsm_rt import controller as ctl
     from otsm_rt.clock import MonotonicClock, PeriodicScheduler
     from otsm_rt.log import format_fields
-    from otsm_tools.bench import child_configs, write_configs
-    from otsm_tools.trace_record import BusSource, Recorder, load_config_file
+    from otsm_tools.bench.cli import child_configs, write_configs
+    from otsm_tools.trace.record import BusSource, Recorder, load_config_file
     from plant_emulator import emulator as emu
 
     channel = f"otsm-bench-{uuid.uuid4().hex[:8]}"

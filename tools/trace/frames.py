@@ -89,7 +89,7 @@ def iter_raw(reader: Any) -> Iterator[tuple[int, can.Message]]:
     """``(receive time ns, can.Message)`` for every ``/can/raw`` record, in file order."""
     import json
 
-    from otsm_tools.trace_schemas import TOPIC_RAW
+    from otsm_tools.trace.schemas import TOPIC_RAW
 
     loads = json.loads
     for m in reader.messages((TOPIC_RAW,)):

@@ -5,7 +5,7 @@ Process layout (the writer never shares a process with a 1 ms loop):
 * the **receive thread** blocks in the socket and puts ``(t_ns, can.Message)`` into a bounded
   queue; when the queue is full the frame is counted as dropped (never blocks the socket);
 * the **main thread** decodes (:func:`otsm_rt.codec.decode`, the only decoder), converts to
-  JSON and writes MCAP in small chunks (:class:`~otsm_tools.mcap_io.TraceWriter`); it also
+  JSON and writes MCAP in small chunks (:class:`~otsm_tools.trace.mcap_io.TraceWriter`); it also
   handles SIGTERM/SIGINT, which finish the file properly (last chunk, summary, indexes).
 
 Timestamps (log time of every message = the frame's receive time, ns since the Unix epoch):
@@ -50,9 +50,9 @@ import can
 
 from otsm_rt import codec
 from otsm_rt.codec import MsgType, Reject
-from otsm_tools import trace_schemas as ts
-from otsm_tools.mcap_io import DEFAULT_CHUNK_SIZE, TraceError, TraceWriter
-from otsm_tools.trace_frames import Gate
+from otsm_tools.trace import schemas as ts
+from otsm_tools.trace.frames import Gate
+from otsm_tools.trace.mcap_io import DEFAULT_CHUNK_SIZE, TraceError, TraceWriter
 
 NS = 1_000_000_000
 RATE_LIMIT_NS = NS  # at most one /log line per key and second of receive time
