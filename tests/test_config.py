@@ -36,6 +36,7 @@ from otsm_rt.config import (
     scenario_from_dict,
     to_dict,
 )
+from otsm_rt.config import loader as cfgloader
 
 FIXTURES = Path(__file__).parent / "files" / "config"
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
@@ -172,7 +173,7 @@ def test_shipped_plant_yaml_equals_documented_defaults():
 def test_shipped_files_document_every_key(path, schema):
     """The templates users copy to /etc/otsm/ must mention every key (set or in a comment)."""
     text = path.read_text()
-    for leaf in cfgmod._leaf_paths(schema):
+    for leaf in cfgloader._leaf_paths(schema):
         name = leaf.rsplit(".", 1)[-1]
         assert re.search(rf"^\s*#?\s*{re.escape(name)}:", text, re.M), f"{path}: {leaf} undocumented"
     assert text.count("#") > 40
