@@ -28,9 +28,10 @@ from typing import Any
 
 import numpy as np
 
+from otsm_rt.config import VELOCITY_SOURCES
+
 __all__ = ["VELOCITY_SOURCES", "Encoder", "EncoderBatch"]
 
-VELOCITY_SOURCES = ("true", "difference", "filtered")
 _CHUNK = 4096
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import json
 import math
@@ -571,3 +572,49 @@ def test_dict_errors_use_prefix():
     assert e.key == "controller.law.alpha" and e.file == "s.yaml"
     e = _raises(plant_config_from_dict, {"axis": {"node_id": 99}}, None, "plant")
     assert e.key == "plant.axis.node_id" and e.file is None
+
+
+# --------------------------------------------------------------------------------------------
+# The package: one source per constant, one-way imports between its modules
+# --------------------------------------------------------------------------------------------
+def test_choices_and_ranges_have_one_definition():
+    """A choice list or range is defined where its meaning lives; config and the emulator reuse it."""
+    from otsm_rt import codec, laws, rt
+    from plant_emulator import encoder
+
+    assert cfgmod.LAW_KINDS is laws.LAW_KINDS
+    assert cfgmod.GC_MODES is rt.GC_MODES
+    assert encoder.VELOCITY_SOURCES is cfgmod.VELOCITY_SOURCES
+    assert PlantConfig(node_id=codec.NODE_MAX).node_id == codec.NODE_MAX
+    e = _raises(ControllerConfig, node_id=codec.NODE_MAX + 1)
+    assert e.key == "node_id" and f"0..{codec.NODE_MAX}" in e.message
+    assert cfgmod.FaultConfig().flood_id == codec.ID_MASK
+    assert _raises(cfgmod.FaultConfig, flood_id=codec.ID_MASK + 1).key == "flood_id"
+
+
+def test_controller_and_plant_default_to_the_same_reference_axis():
+    c, p = ControllerConfig(), PlantConfig()
+    assert (c.mass, c.force_bound, c.period_s) == (p.mass, p.force_bound, p.period_s) == (
+        cfgmod.REFERENCE_MASS, cfgmod.REFERENCE_FORCE_BOUND, cfgmod.DEFAULT_PERIOD_S)
+
+
+def test_every_exported_name_resolves_on_the_package():
+    assert [name for name in cfgmod.__all__ if not hasattr(cfgmod, name)] == []
+    assert len(set(cfgmod.__all__)) == len(cfgmod.__all__)
+
+
+CONFIG_FLOORS = {"fields": 0, "common": 1, "controller": 2, "plant": 2, "scenario": 3, "loader": 4}
+
+
+def test_config_modules_import_one_way():
+    """fields <- common <- controller / plant <- scenario <- loader; nothing from above otsm_rt."""
+    pkg = Path(cfgmod.__file__).parent
+    assert {p.stem for p in pkg.glob("*.py")} == set(CONFIG_FLOORS) | {"__init__"}
+    for name, floor in CONFIG_FLOORS.items():
+        tree = ast.parse((pkg / f"{name}.py").read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                assert CONFIG_FLOORS[node.module] < floor, f"{name} imports .{node.module}"
+            if isinstance(node, ast.ImportFrom) and node.level == 0:
+                assert node.module.split(".")[0] not in ("plant_emulator", "otsm_tools"), name
+                assert not node.module.startswith("otsm_rt.config"), name
