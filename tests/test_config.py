@@ -24,6 +24,7 @@ from otsm_rt.config import (
     FrozenDict,
     HarmonicConfig,
     LawConfig,
+    LimitsConfig,
     PlantConfig,
     RealtimeConfig,
     Scenario,
@@ -572,6 +573,63 @@ def test_dict_errors_use_prefix():
     assert e.key == "controller.law.alpha" and e.file == "s.yaml"
     e = _raises(plant_config_from_dict, {"axis": {"node_id": 99}}, None, "plant")
     assert e.key == "plant.axis.node_id" and e.file is None
+
+
+# --------------------------------------------------------------------------------------------
+# LimitsConfig.violation: the one limits check (config set point, controller at run time)
+# --------------------------------------------------------------------------------------------
+LIMITS = LimitsConfig(position_min=-2.0, position_max=1.0, velocity_max=4.0)
+
+
+@pytest.mark.parametrize(("position", "velocity"), [
+    (0.0, 0.0), (-2.0, 4.0), (1.0, -4.0), (0.5, 3.99),  # the bounds themselves are inside
+])
+def test_limits_violation_none_inside(position, velocity):
+    assert LIMITS.violation(position, velocity) is None
+
+
+@pytest.mark.parametrize(("position", "velocity", "message"), [
+    (1.2, 0.0, "position 1.2 above limits.position_max 1"),
+    (-3.0, 0.0, "position -3 below limits.position_min -2"),
+    (0.0, 5.0, "|velocity| 5 above limits.velocity_max 4"),
+    (0.0, -5.0, "|velocity| 5 above limits.velocity_max 4"),
+    (-3.0, 5.0, "position -3 below limits.position_min -2"),  # position is reported first
+])
+def test_limits_violation_names_value_and_limit(position, velocity, message):
+    assert LIMITS.violation(position, velocity) == message
+
+
+def test_limits_violation_nan_violates_nothing_of_its_own():
+    nan = math.nan
+    assert LIMITS.violation(nan, 0.0) is None
+    assert LIMITS.violation(0.0, nan) is None
+    assert LIMITS.violation(nan, nan) is None
+    assert LIMITS.violation(nan, 5.0) == "|velocity| 5 above limits.velocity_max 4"
+    assert LIMITS.violation(1.2, nan) == "position 1.2 above limits.position_max 1"
+
+
+def test_limits_violation_unset_limits_never_trip():
+    assert LimitsConfig().violation(1e9, -1e9) is None
+    assert LimitsConfig(position_max=1.0).violation(-1e9, 1e9) is None
+    assert LimitsConfig(velocity_max=1.0).violation(1e9, 0.5) is None
+
+
+@pytest.mark.parametrize(("limits", "setpoint", "key", "message"), [
+    ({"position_min": -1.0}, {"position": -1.5}, "setpoint.position",
+     "set point position -1.5 below limits.position_min -1"),
+    ({"position_max": 1.0}, {"position": 2.0}, "setpoint.position",
+     "set point position 2 above limits.position_max 1"),
+    ({"velocity_max": 0.5}, {"velocity": -0.75}, "setpoint.velocity",
+     "set point |velocity| 0.75 above limits.velocity_max 0.5"),
+    ({"position_max": 1.0, "velocity_max": 0.5}, {"position": 0.0, "velocity": 1.0},
+     "setpoint.velocity", "set point |velocity| 1 above limits.velocity_max 0.5"),
+])
+def test_setpoint_outside_limits_is_a_config_error(limits, setpoint, key, message):
+    e = _raises(controller_config_from_dict, {"limits": limits, "setpoint": setpoint}, "c.yaml")
+    assert (e.file, e.key, e.message) == ("c.yaml", key, message)
+    e = _raises(ControllerConfig, limits=LimitsConfig(**limits),
+                setpoint=cfgmod.SetpointConfig(**setpoint))
+    assert (e.key, e.message) == (key, message)
 
 
 # --------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -90,6 +91,26 @@ class LimitsConfig:
         _set(self, "position_max", hi)
         _set(self, "velocity_max", vmax)
 
+    def violation(self, position: float, velocity: float) -> str | None:
+        """None inside the envelope, else which limit is left, naming the value and the key.
+
+        E.g. ``"position 1.2 above limits.position_max 1"``; position is checked before
+        velocity. The one limits check: the config uses it for the initial set point, the
+        controller for set points and feedback at run time. A NaN position or velocity
+        compares false, so it violates no limit of its own (the controller has always behaved
+        so). No allocation unless a limit is left: this runs once per feedback frame.
+        """
+        lo = self.position_min
+        if lo is not None and position < lo:
+            return f"position {position:g} below limits.position_min {lo:g}"
+        hi = self.position_max
+        if hi is not None and position > hi:
+            return f"position {position:g} above limits.position_max {hi:g}"
+        vmax = self.velocity_max
+        if vmax is not None and abs(velocity) > vmax:
+            return f"|velocity| {abs(velocity):g} above limits.velocity_max {vmax:g}"
+        return None
+
 
 @dataclass(frozen=True)
 class WatchdogConfig:
@@ -143,15 +164,11 @@ class ControllerConfig:
                           ("bus", BusConfig), ("realtime", RealtimeConfig)):
             _sub(self, name, cls)
         lim, sp = self.limits, self.setpoint
-        if lim.position_min is not None and sp.position < lim.position_min:
-            _fail("setpoint.position",
-                  f"{sp.position:g} is below limits.position_min ({lim.position_min:g})")
-        if lim.position_max is not None and sp.position > lim.position_max:
-            _fail("setpoint.position",
-                  f"{sp.position:g} is above limits.position_max ({lim.position_max:g})")
-        if lim.velocity_max is not None and abs(sp.velocity) > lim.velocity_max:
-            _fail("setpoint.velocity",
-                  f"|{sp.velocity:g}| exceeds limits.velocity_max ({lim.velocity_max:g})")
+        # one component at a time, so the error names its key: NaN violates no limit
+        for key, bad in (("setpoint.position", lim.violation(sp.position, math.nan)),
+                         ("setpoint.velocity", lim.violation(math.nan, sp.velocity))):
+            if bad is not None:
+                _fail(key, f"set point {bad}")
         if self.watchdog.status_rate_hz > 1.0 / self.period_s:
             _fail("watchdog.status_rate_hz",
                   f"{self.watchdog.status_rate_hz:g} Hz exceeds the loop rate "
