@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import json
 import math
@@ -23,6 +24,7 @@ from otsm_rt.config import (
     FrozenDict,
     HarmonicConfig,
     LawConfig,
+    LimitsConfig,
     PlantConfig,
     RealtimeConfig,
     Scenario,
@@ -36,6 +38,7 @@ from otsm_rt.config import (
     scenario_from_dict,
     to_dict,
 )
+from otsm_rt.config import loader as cfgloader
 
 FIXTURES = Path(__file__).parent / "files" / "config"
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
@@ -172,7 +175,7 @@ def test_shipped_plant_yaml_equals_documented_defaults():
 def test_shipped_files_document_every_key(path, schema):
     """The templates users copy to /etc/otsm/ must mention every key (set or in a comment)."""
     text = path.read_text()
-    for leaf in cfgmod._leaf_paths(schema):
+    for leaf in cfgloader._leaf_paths(schema):
         name = leaf.rsplit(".", 1)[-1]
         assert re.search(rf"^\s*#?\s*{re.escape(name)}:", text, re.M), f"{path}: {leaf} undocumented"
     assert text.count("#") > 40
@@ -570,3 +573,106 @@ def test_dict_errors_use_prefix():
     assert e.key == "controller.law.alpha" and e.file == "s.yaml"
     e = _raises(plant_config_from_dict, {"axis": {"node_id": 99}}, None, "plant")
     assert e.key == "plant.axis.node_id" and e.file is None
+
+
+# --------------------------------------------------------------------------------------------
+# LimitsConfig.violation: the one limits check (config set point, controller at run time)
+# --------------------------------------------------------------------------------------------
+LIMITS = LimitsConfig(position_min=-2.0, position_max=1.0, velocity_max=4.0)
+
+
+@pytest.mark.parametrize(("position", "velocity"), [
+    (0.0, 0.0), (-2.0, 4.0), (1.0, -4.0), (0.5, 3.99),  # the bounds themselves are inside
+])
+def test_limits_violation_none_inside(position, velocity):
+    assert LIMITS.violation(position, velocity) is None
+
+
+@pytest.mark.parametrize(("position", "velocity", "message"), [
+    (1.2, 0.0, "position 1.2 above limits.position_max 1"),
+    (-3.0, 0.0, "position -3 below limits.position_min -2"),
+    (0.0, 5.0, "|velocity| 5 above limits.velocity_max 4"),
+    (0.0, -5.0, "|velocity| 5 above limits.velocity_max 4"),
+    (-3.0, 5.0, "position -3 below limits.position_min -2"),  # position is reported first
+])
+def test_limits_violation_names_value_and_limit(position, velocity, message):
+    assert LIMITS.violation(position, velocity) == message
+
+
+def test_limits_violation_nan_violates_nothing_of_its_own():
+    nan = math.nan
+    assert LIMITS.violation(nan, 0.0) is None
+    assert LIMITS.violation(0.0, nan) is None
+    assert LIMITS.violation(nan, nan) is None
+    assert LIMITS.violation(nan, 5.0) == "|velocity| 5 above limits.velocity_max 4"
+    assert LIMITS.violation(1.2, nan) == "position 1.2 above limits.position_max 1"
+
+
+def test_limits_violation_unset_limits_never_trip():
+    assert LimitsConfig().violation(1e9, -1e9) is None
+    assert LimitsConfig(position_max=1.0).violation(-1e9, 1e9) is None
+    assert LimitsConfig(velocity_max=1.0).violation(1e9, 0.5) is None
+
+
+@pytest.mark.parametrize(("limits", "setpoint", "key", "message"), [
+    ({"position_min": -1.0}, {"position": -1.5}, "setpoint.position",
+     "set point position -1.5 below limits.position_min -1"),
+    ({"position_max": 1.0}, {"position": 2.0}, "setpoint.position",
+     "set point position 2 above limits.position_max 1"),
+    ({"velocity_max": 0.5}, {"velocity": -0.75}, "setpoint.velocity",
+     "set point |velocity| 0.75 above limits.velocity_max 0.5"),
+    ({"position_max": 1.0, "velocity_max": 0.5}, {"position": 0.0, "velocity": 1.0},
+     "setpoint.velocity", "set point |velocity| 1 above limits.velocity_max 0.5"),
+])
+def test_setpoint_outside_limits_is_a_config_error(limits, setpoint, key, message):
+    e = _raises(controller_config_from_dict, {"limits": limits, "setpoint": setpoint}, "c.yaml")
+    assert (e.file, e.key, e.message) == ("c.yaml", key, message)
+    e = _raises(ControllerConfig, limits=LimitsConfig(**limits),
+                setpoint=cfgmod.SetpointConfig(**setpoint))
+    assert (e.key, e.message) == (key, message)
+
+
+# --------------------------------------------------------------------------------------------
+# The package: one source per constant, one-way imports between its modules
+# --------------------------------------------------------------------------------------------
+def test_choices_and_ranges_have_one_definition():
+    """A choice list or range is defined where its meaning lives; config and the emulator reuse it."""
+    from otsm_rt import codec, laws, rt
+    from plant_emulator import encoder
+
+    assert cfgmod.LAW_KINDS is laws.LAW_KINDS
+    assert cfgmod.GC_MODES is rt.GC_MODES
+    assert encoder.VELOCITY_SOURCES is cfgmod.VELOCITY_SOURCES
+    assert PlantConfig(node_id=codec.NODE_MAX).node_id == codec.NODE_MAX
+    e = _raises(ControllerConfig, node_id=codec.NODE_MAX + 1)
+    assert e.key == "node_id" and f"0..{codec.NODE_MAX}" in e.message
+    assert cfgmod.FaultConfig().flood_id == codec.ID_MASK
+    assert _raises(cfgmod.FaultConfig, flood_id=codec.ID_MASK + 1).key == "flood_id"
+
+
+def test_controller_and_plant_default_to_the_same_reference_axis():
+    c, p = ControllerConfig(), PlantConfig()
+    assert (c.mass, c.force_bound, c.period_s) == (p.mass, p.force_bound, p.period_s) == (
+        cfgmod.REFERENCE_MASS, cfgmod.REFERENCE_FORCE_BOUND, cfgmod.DEFAULT_PERIOD_S)
+
+
+def test_every_exported_name_resolves_on_the_package():
+    assert [name for name in cfgmod.__all__ if not hasattr(cfgmod, name)] == []
+    assert len(set(cfgmod.__all__)) == len(cfgmod.__all__)
+
+
+CONFIG_FLOORS = {"fields": 0, "common": 1, "controller": 2, "plant": 2, "scenario": 3, "loader": 4}
+
+
+def test_config_modules_import_one_way():
+    """fields <- common <- controller / plant <- scenario <- loader; nothing from above otsm_rt."""
+    pkg = Path(cfgmod.__file__).parent
+    assert {p.stem for p in pkg.glob("*.py")} == set(CONFIG_FLOORS) | {"__init__"}
+    for name, floor in CONFIG_FLOORS.items():
+        tree = ast.parse((pkg / f"{name}.py").read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                assert CONFIG_FLOORS[node.module] < floor, f"{name} imports .{node.module}"
+            if isinstance(node, ast.ImportFrom) and node.level == 0:
+                assert node.module.split(".")[0] not in ("plant_emulator", "otsm_tools"), name
+                assert not node.module.startswith("otsm_rt.config"), name
