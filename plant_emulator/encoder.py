@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from otsm_rt.config import VELOCITY_SOURCES
+from otsm_rt.config import VELOCITY_SOURCES, EncoderConfig
 
 __all__ = ["VELOCITY_SOURCES", "Encoder", "EncoderBatch"]
 
@@ -73,7 +73,7 @@ class Encoder:
         self,
         counts_per_unit: float | None = None,
         velocity: str = "true",
-        filter_tau_s: float = 0.002,
+        filter_tau_s: float = EncoderConfig.filter_tau_s,
         position_noise: float = 0.0,
         velocity_noise: float = 0.0,
         seed: Any = None,
@@ -174,7 +174,7 @@ class EncoderBatch:
         n: int,
         counts_per_unit: float | None = None,
         velocity: str = "true",
-        filter_tau_s: float = 0.002,
+        filter_tau_s: float = EncoderConfig.filter_tau_s,
         position_noise: float = 0.0,
         velocity_noise: float = 0.0,
         seed: Any = None,

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import can
 
-from otsm_rt.codec import FaultKind
+from otsm_rt.codec import ID_MASK, FaultKind
 from otsm_rt.config import FaultConfig
 
 #: What the injector decided for one encoder frame.
@@ -72,7 +72,7 @@ class FaultPlan:
     silent_from_tick: int | None = None
     silent_until_tick: int | None = None
     flood_rate_hz: float = 0.0
-    flood_id: int = 0x7FF
+    flood_id: int = FaultConfig.flood_id
     ignore_commands: bool = False
 
     @classmethod
@@ -211,7 +211,7 @@ class FaultInjector:
         if silent:
             return
         fid = self.plan.flood_id
-        ext = fid > 0x7FF
+        ext = fid > ID_MASK
         rnd = self._rng_flood.getrandbits
         for _ in range(due):
             out.append(

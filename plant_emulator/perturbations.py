@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from otsm_rt.config import SWITCHING, BinaryConfig
+
 __all__ = [
     "Perturbation",
     "DahlFriction",
@@ -37,7 +39,6 @@ __all__ = [
     "SWITCHING",
 ]
 
-SWITCHING = ("poisson", "periodic")
 
 
 def _finite(value: Any, name: str, *, positive: bool = False, nonneg: bool = False) -> float:
@@ -257,7 +258,7 @@ class RandomBinary(Perturbation):
         self,
         amplitude: float,
         switching: str = "poisson",
-        hold_s: float = 0.1,
+        hold_s: float = BinaryConfig.hold_s,
         seed: int | np.random.SeedSequence | None = None,
     ) -> None:
         self.amplitude = _finite(amplitude, "binary.amplitude")

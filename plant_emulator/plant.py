@@ -20,9 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from otsm_rt.config import INTEGRATORS
+
 __all__ = ["INTEGRATORS", "Plant", "PlantBatch", "clamp_force"]
 
-INTEGRATORS = ("zoh", "euler")
 
 
 def _check(mass: float, force_bound: float, integrator: str) -> tuple[float, float]:
