@@ -1,12 +1,14 @@
-"""Shared fixtures. vcan tests: skipped locally without vcan0, but a *failure* under CI=true."""
+"""Shared fixtures and hooks. vcan tests: skipped locally without vcan0, a *failure* under CI=true.
+
+Plain helpers live in ``tests/support`` (tests import those, never this file).
+"""
 
 from __future__ import annotations
 
 import os
 
 import pytest
-
-VCAN_CHANNEL = os.environ.get("OTSM_VCAN_CHANNEL", "vcan0")
+from support.transport import SOCKETCAN, VCAN_CHANNEL, VIRTUAL, Transport
 
 
 def vcan_available(channel: str = VCAN_CHANNEL) -> str | None:
@@ -32,3 +34,12 @@ def pytest_runtest_setup(item):
     if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
         pytest.fail(f"CI=true and this vcan test cannot run: {reason}", pytrace=False)
     pytest.skip(f"no vcan: {reason}")
+
+
+@pytest.fixture(params=[VIRTUAL, pytest.param(SOCKETCAN, marks=pytest.mark.vcan)])
+def transport(request: pytest.FixtureRequest) -> Transport:
+    """The bus a component test runs over, once per transport: a virtual channel of its own,
+    and the vcan channel (marked ``vcan``: ``-m vcan`` runs only that one, ``-m "not vcan"``
+    only the virtual one). A test that only makes sense on one of them narrows it with
+    ``@pytest.mark.parametrize("transport", [VIRTUAL], indirect=True)``."""
+    return Transport.of(request.param)

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+from support.transport import VCAN_CHANNEL as CHANNEL
 
 from otsm_rt import codec
 from otsm_rt.codec import DecodeError, MsgType
@@ -45,7 +46,6 @@ from otsm_tools.bench.procs import Child, wait_ready
 from otsm_tools.trace.frames import iter_raw
 from otsm_tools.trace.mcap_io import ReadStatus, TraceReader
 
-CHANNEL = os.environ.get("OTSM_VCAN_CHANNEL", "vcan0")
 NODE = 0
 #: READY=1 guard per process (Python start in the guest is 1-2 s; 30 s is a liveness guard).
 READY_TIMEOUT_S = 30.0

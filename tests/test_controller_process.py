@@ -1,8 +1,9 @@
 """The daemon as a process: CLI exit codes, the RT loop on a bus, SIGTERM, sd_notify, bus errors.
 
-Bus scenarios are parametrised over the transport: ``virtual`` (the loop in a thread of this
-process; python-can's virtual bus does not cross processes) and ``socketcan`` (marked
-``vcan``: ``otsm-controller`` as a subprocess on vcan0, the scripted plant in this process).
+Bus scenarios run on both transports (the ``transport`` fixture, tests/support/transport.py):
+``virtual`` (the loop in a thread of this process; python-can's virtual bus does not cross
+processes) and ``socketcan`` (marked ``vcan``: ``otsm-controller`` as a subprocess on the vcan
+channel, the scripted plant in this process).
 The plant runs in lock-step (it waits for the command answering each encoder frame), so the
 outcome never depends on the machine's speed; the feedback timeout is raised for the same
 reason except where feedback loss is the point of the test.
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import can
 import pytest
+from support.transport import VIRTUAL, Transport, virtual_channel
 
 from otsm_rt import codec
 from otsm_rt.bus import open_bus
@@ -40,15 +42,10 @@ except ImportError:  # pragma: no cover
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config" / "controller.yaml"
-VCAN = os.environ.get("OTSM_VCAN_CHANNEL", "vcan0")
 NODE = 9
 M, U, DT = 0.1, 1.0, 1e-3
 # Lock-step plant: the loop's wall-clock timeout must not depend on this machine's speed.
 CALM = ["axis.node_id=9", "watchdog.feedback_timeout_periods=200"]
-
-
-def chan() -> str:
-    return f"otsm-proc-{uuid.uuid4().hex[:8]}"
 
 
 @pytest.fixture(autouse=True)
@@ -121,12 +118,13 @@ class NotifySocket:
 
 # ------------------------------------------------------------------------------ the daemon
 class Daemon:
-    """otsm-controller on *kind*: a thread running run() (virtual) or a subprocess (socketcan)."""
+    """otsm-controller on *transport*: a subprocess where the bus crosses processes
+    (socketcan), else a thread of this process running run() (virtual)."""
 
-    def __init__(self, kind: str, channel: str, overrides: list[str],
+    def __init__(self, transport: Transport, overrides: list[str],
                  notify: NotifySocket, watchdog_usec: int | None = None,
                  hooks: LoopHooks | None = None) -> None:
-        self.kind, self.channel, self.overrides = kind, channel, overrides
+        self.transport, self.overrides = transport, overrides
         self.notify = notify
         self.watchdog_usec = watchdog_usec
         self.hooks = hooks
@@ -141,10 +139,10 @@ class Daemon:
         env = {"NOTIFY_SOCKET": self.notify.name}
         if self.watchdog_usec:
             env["WATCHDOG_USEC"] = str(self.watchdog_usec)
-        if self.kind == "socketcan":
+        if self.transport.crosses_processes:
             args = [sys.executable, "-m", "otsm_rt.controller", "--config", str(CONFIG),
-                    "--interface", "socketcan", "--channel", self.channel, "--auto-enable",
-                    "--no-rt", "--log-level", "info"]
+                    "--interface", self.transport.kind, "--channel", self.transport.channel,
+                    "--auto-enable", "--no-rt", "--log-level", "info"]
             for o in self.overrides:
                 args += ["--set", o]
             penv = dict(os.environ, **env, PYTHONPATH=str(REPO))
@@ -153,7 +151,8 @@ class Daemon:
                                          stderr=self._err, text=True)
             return
         cfg = load_controller_config(CONFIG, self.overrides)
-        bus = open_bus(cfg.bus, "virtual", self.channel, node_id=cfg.node_id)
+        bus = open_bus(cfg.bus, self.transport.kind, self.transport.channel,
+                       node_id=cfg.node_id)
         self.core = ControllerCore(cfg, auto_enable=True)
         notifier = Notifier(env=env)
 
@@ -274,18 +273,11 @@ class PlantSide:
         return out
 
 
-def plant_bus(kind: str, channel: str) -> can.BusABC:
+def plant_bus(transport: Transport) -> can.BusABC:
     filters = [{"can_id": codec.frame_id(NODE, t), "can_mask": 0x7FF, "extended": False}
                for t in (MsgType.FORCE_COMMAND, MsgType.CONTROLLER_STATUS,
                          MsgType.CONTROLLER_REJECTS)]
-    return can.Bus(interface=kind, channel=channel, can_filters=filters,
-                   receive_own_messages=False)
-
-
-@pytest.fixture(params=["virtual", pytest.param("socketcan", marks=pytest.mark.vcan)])
-def transport(request):
-    kind = request.param
-    return kind, (chan() if kind == "virtual" else VCAN)
+    return transport.bus(can_filters=filters, receive_own_messages=False)
 
 
 @pytest.fixture
@@ -295,10 +287,9 @@ def notify():
     n.close()
 
 
-def start_pair(transport, notify, overrides=CALM, **kw):
-    kind, channel = transport
-    daemon = Daemon(kind, channel, list(overrides), notify, **kw)
-    bus = plant_bus(kind, channel)
+def start_pair(transport: Transport, notify: NotifySocket, overrides=CALM, **kw):
+    daemon = Daemon(transport, list(overrides), notify, **kw)
+    bus = plant_bus(transport)
     daemon.start()
     daemon.wait_ready()
     return daemon, PlantSide(bus)
@@ -444,7 +435,7 @@ def test_sd_notify_watchdog_stops_when_the_loop_stalls(notify):
             release.wait(30.0)
 
     watchdog_usec = 100_000  # pings every 50 ms
-    daemon, side = start_pair(("virtual", chan()), notify, watchdog_usec=watchdog_usec,
+    daemon, side = start_pair(Transport.of(VIRTUAL), notify, watchdog_usec=watchdog_usec,
                               hooks=LoopHooks(on_frame=on_frame))
     try:
         side.handshake()
@@ -483,7 +474,7 @@ def test_sd_notify_watchdog_stops_when_the_loop_stalls(notify):
 
 
 def test_no_watchdog_pings_after_an_internal_fault(notify):
-    daemon, side = start_pair(("virtual", chan()), notify, watchdog_usec=100_000)
+    daemon, side = start_pair(Transport.of(VIRTUAL), notify, watchdog_usec=100_000)
     try:
         side.handshake()
         assert notify.wait_for("WATCHDOG=1", 10.0)
@@ -522,13 +513,14 @@ def test_bad_config_exits_2_naming_the_key_before_touching_the_bus(tmp_path):
 
 def test_missing_config_and_bad_override_exit_2(tmp_path):
     missing = tmp_path / "nope.yaml"
-    assert main(["--config", str(missing), "--interface", "virtual", "--channel", chan()]) == 2
-    assert main(["--config", str(CONFIG), "--interface", "virtual", "--channel", chan(),
-                 "--set", "watchdog.no_such_key=1"]) == 2
+    assert main(["--config", str(missing), "--interface", "virtual",
+                 "--channel", virtual_channel()]) == 2
+    assert main(["--config", str(CONFIG), "--interface", "virtual",
+                 "--channel", virtual_channel(), "--set", "watchdog.no_such_key=1"]) == 2
 
 
 def test_bad_config_sends_nothing_on_the_bus(tmp_path, capsys):
-    ch = chan()
+    ch = virtual_channel()
     listener = can.Bus(interface="virtual", channel=ch)
     try:
         bad = write_cfg(tmp_path, CONFIG.read_text().replace("mass: 0.1", "mass: .nan"))
@@ -549,8 +541,8 @@ def test_unopenable_bus_exits_2_naming_interface_and_channel(capsys):
 
 def test_main_handles_sigterm_in_the_main_thread():
     """The real signal handler: SIGTERM from another thread -> safe command last, exit 0."""
-    ch = chan()
-    bus = plant_bus("virtual", ch)
+    ch = virtual_channel()
+    bus = plant_bus(Transport(VIRTUAL, ch))
     side = PlantSide(bus)
     result: dict = {}
 
@@ -582,8 +574,8 @@ def test_main_handles_sigterm_in_the_main_thread():
 
 
 def test_main_duration_stops_cleanly(capsys):
-    ch = chan()
-    listener = plant_bus("virtual", ch)
+    ch = virtual_channel()
+    listener = plant_bus(Transport(VIRTUAL, ch))
     args = ["--config", str(CONFIG), "--interface", "virtual", "--channel", ch, "--no-rt",
             "--duration", "0.3", "--set", "axis.node_id=9"]
     try:
@@ -634,11 +626,11 @@ def _run_in_thread(bus, core, **kw):
 
 
 def test_send_failures_fault_bus_off_and_the_loop_survives():
-    ch = chan()
+    ch = virtual_channel()
     cfg = load_controller_config(CONFIG, CALM)
     flaky = FlakyBus(open_bus(cfg.bus, "virtual", ch, node_id=NODE))
     core = ControllerCore(cfg, auto_enable=True)
-    side = PlantSide(plant_bus("virtual", ch))
+    side = PlantSide(plant_bus(Transport(VIRTUAL, ch)))
     stop, th, box = _run_in_thread(flaky, core)
     try:
         side.handshake()
@@ -663,7 +655,7 @@ def test_send_failures_fault_bus_off_and_the_loop_survives():
 
 
 def test_dead_backend_is_reopened_with_backoff():
-    ch = chan()
+    ch = virtual_channel()
     cfg = load_controller_config(CONFIG, CALM)
     first = open_bus(cfg.bus, "virtual", ch, node_id=NODE)
     opened = []
@@ -674,7 +666,7 @@ def test_dead_backend_is_reopened_with_backoff():
         return b
 
     core = ControllerCore(cfg, auto_enable=True)
-    side = PlantSide(plant_bus("virtual", ch))
+    side = PlantSide(plant_bus(Transport(VIRTUAL, ch)))
     stop, th, box = _run_in_thread(first, core, reopen=reopen)
     try:
         side.handshake()

@@ -12,12 +12,12 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import can
 import numpy as np
 import pytest
+from support.transport import VCAN_CHANNEL, virtual_channel
 from test_trace_helpers import NS, T0_NS, closed_loop, write_trace
 
 from otsm_rt import codec
@@ -26,11 +26,6 @@ from otsm_tools.trace import cli as trace
 from otsm_tools.trace.busload import _crc15_bitwise, frame_bits, max_stuff_bits, nominal_bits
 from otsm_tools.trace.replay import load_frames, parse_ids, replay
 from otsm_tools.trace.report import report_dict
-
-
-def chan() -> str:
-    return f"otsm-trace-{uuid.uuid4().hex[:8]}"
-
 
 # ------------------------------------------------------------------------------- replay
 
@@ -70,7 +65,7 @@ def test_replay_reproduces_sequence_and_relative_timing_on_virtual(tmp_path: Pat
     sendable = [(t, m) for t, m in orig if not m.is_error_frame]
     frames = load_frames(p)
     assert len(frames) == len(sendable) and frames.skipped_error == 1
-    ch = chan()
+    ch = virtual_channel()
     with can.Bus(interface="virtual", channel=ch) as tx, \
             can.Bus(interface="virtual", channel=ch) as rx:
         res = replay(frames, tx, speed=1.0)
@@ -97,7 +92,7 @@ def test_replay_speed_and_id_filter(tmp_path: Path) -> None:
     enc_id = codec.frame_id(0, codec.MsgType.ENCODER)
     frames = load_frames(p, parse_ids(f"0x{enc_id:03X}"))
     assert len(frames) == 30 and frames.skipped_ids == 30
-    ch = chan()
+    ch = virtual_channel()
     with can.Bus(interface="virtual", channel=ch) as tx, \
             can.Bus(interface="virtual", channel=ch) as rx:
         res = replay(frames, tx, speed=4.0)
@@ -112,7 +107,7 @@ def test_replay_speed_and_id_filter(tmp_path: Path) -> None:
 def test_replay_cli_on_virtual_bus(tmp_path: Path, capsys) -> None:
     p = tmp_path / "paced.mcap"
     _paced_trace(p)
-    ch = chan()
+    ch = virtual_channel()
     with can.Bus(interface="virtual", channel=ch) as rx:
         rc = trace.main(["replay", str(p), "--interface", "virtual", "--channel", ch,
                          "--speed", "10", "--json"])
@@ -302,8 +297,6 @@ def test_bus_load_of_a_known_rate(tmp_path: Path) -> None:
 @pytest.mark.vcan
 def test_socketcan_recorder_kernel_timestamps_and_drop_counter(tmp_path: Path) -> None:
     """On vcan0: exact counts, kernel (SO_TIMESTAMPNS) stamps, SO_RXQ_OVFL counter at 0."""
-    from conftest import VCAN_CHANNEL
-
     from otsm_tools.trace.record import Recorder, SocketcanSource, open_source
 
     bus, source = open_source("socketcan", VCAN_CHANNEL, "software")
@@ -349,8 +342,6 @@ def test_socketcan_recorder_kernel_timestamps_and_drop_counter(tmp_path: Path) -
 
 @pytest.mark.vcan
 def test_replay_over_vcan(tmp_path: Path) -> None:
-    from conftest import VCAN_CHANNEL
-
     p = tmp_path / "paced.mcap"
     _paced_trace(p)
     with can.Bus(interface="socketcan", channel=VCAN_CHANNEL) as rx:
@@ -457,8 +448,6 @@ def test_write_error_mid_run_stops_cleanly_and_keeps_the_chunks(tmp_path: Path) 
 
 @pytest.mark.vcan
 def test_hardware_timestamps_fall_back_to_software_on_vcan(tmp_path: Path) -> None:
-    from conftest import VCAN_CHANNEL
-
     from otsm_tools.trace.record import open_source
 
     bus, source = open_source("socketcan", VCAN_CHANNEL, "hardware")

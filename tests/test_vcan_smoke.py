@@ -18,10 +18,10 @@ import time
 
 import can
 import pytest
+from support.transport import VCAN_CHANNEL as CHANNEL
 
 pytestmark = pytest.mark.vcan
 
-CHANNEL = os.environ.get("OTSM_VCAN_CHANNEL", "vcan0")
 WHERE = "UML guest" if os.environ.get("OTSM_UML_GUEST") == "1" else "native vcan"
 CAN_FRAME = struct.Struct("=IB3x8s")
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
