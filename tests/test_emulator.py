@@ -1,22 +1,26 @@
-"""The plant emulator in one process: EmulatorCore + run() on python-can's ``virtual`` bus.
+"""The plant emulator in one process: EmulatorCore + run() over a bus, on both transports.
 
-Time is a FakeClock, so a simulated second takes milliseconds and nothing here depends on the
-machine's speed. A listener bus on the same virtual channel sees exactly what the emulator
-sends; a scripted "controller" answers from the ``on_tick`` hook, so its commands are drained
-at the next tick like a real controller's. Counts of frames are compared with what the emulator
-claims (``core.injected``) and with what :class:`RxValidator` detects on the receiving side.
+The ``transport`` fixture (tests/support/transport.py) runs each bus test on python-can's
+``virtual`` bus and again on SocketCAN (vcan, marked ``vcan``). Time is a FakeClock, so a
+simulated second takes milliseconds and nothing here depends on the machine's speed. A listener
+bus on the same channel sees exactly what the emulator sends (each tick it reads as many frames
+as the emulator sent, so a slow kernel cannot shift a frame to the next tick); a scripted
+"controller" answers from the ``on_tick`` hook through a :class:`Sender`, whose ``send``
+returns once the emulator's bus holds the frame, so its commands are drained at the next tick
+like a real controller's. Counts of frames are compared with what the emulator claims
+(``core.injected``) and with what :class:`RxValidator` detects on the receiving side.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 from collections import Counter
 from collections.abc import Callable
 
 import can
 import pytest
+from support.transport import FRAME_GUARD_S, Transport
 
 from otsm_rt import codec
 from otsm_rt.clock import FakeClock, PeriodicScheduler
@@ -27,7 +31,10 @@ from plant_emulator.emulator import ENCODER_CLIPPED, EmulatorCore, format_stats,
 
 NODE = 3
 M, U = 0.1, 1.0
-_channels = itertools.count()
+#: What the test's "controller" sends (the emulator sends none of these, see Bench.frames).
+CONTROLLER_IDS = frozenset(codec.frame_id(NODE, t) for t in (
+    MsgType.CONTROL, MsgType.FORCE_COMMAND, MsgType.SETPOINT, MsgType.CONTROLLER_STATUS,
+    MsgType.CONTROLLER_REJECTS))
 
 
 def make_cfg(**kw) -> PlantConfig:
@@ -51,12 +58,15 @@ class Rx:
 
 
 class Bench:
-    """Emulator bus + listener bus on a fresh virtual channel, a FakeClock and a scheduler."""
+    """Emulator bus, listener bus and the controller's sender on *transport*, a FakeClock and a
+    scheduler. The emulator's bus has no filters (what :class:`Sender` relies on)."""
 
-    def __init__(self, cfg: PlantConfig, lateness: Callable[[int], int] | None = None) -> None:
-        ch = f"emu-test-{next(_channels)}"
-        self.emu_bus = can.Bus(interface="virtual", channel=ch, receive_own_messages=False)
-        self.bus = can.Bus(interface="virtual", channel=ch, receive_own_messages=False)
+    def __init__(self, cfg: PlantConfig, transport: Transport,
+                 lateness: Callable[[int], int] | None = None) -> None:
+        self.transport = transport
+        self.emu_bus = transport.bus(receive_own_messages=False)
+        self.bus = transport.bus(receive_own_messages=False)
+        self.sender = transport.sender(CONTROLLER_IDS)
         self.core = EmulatorCore(cfg)
         self.period_ns = self.core.period_ns
         self.clock = FakeClock(0, lateness_fn=lateness)
@@ -69,6 +79,11 @@ class Bench:
     def close(self) -> None:
         self.emu_bus.shutdown()
         self.bus.shutdown()
+        self.sender.shutdown()
+
+    def send(self, msg: can.Message) -> None:
+        """Send as the controller: the emulator's next tick drains it."""
+        self.sender.send(msg)
 
     def send_command(self, force: float, answers: int = 0, counter: int | None = None,
                      corrupt: bool = False) -> None:
@@ -76,23 +91,33 @@ class Bench:
         m = codec.encode(codec.ForceCommand(force, answers & 0x0F, counter=c), NODE)
         if corrupt:
             m.data[0] ^= 0x5A
-        self.bus.send(m)
+        self.send(m)
         self.commands_sent += 1
 
     def run(self, duration_s: float, controller: Callable[[Bench, object, list[Rx]], None]
             | None = None, **kw) -> int:
+        tx_errors = self.core.tx_errors
+
         def hook(tick, sent):
+            nonlocal tx_errors
             self.ticks.append(tick)
-            got = []
-            while True:
-                m = self.bus.recv(timeout=0)
-                if m is None:
-                    break
-                got.append(Rx(self.core.index, m))
+            got = self._receive(len(sent) - (self.core.tx_errors - tx_errors))
+            tx_errors = self.core.tx_errors
             self.frames.extend(got)
             if controller is not None:
                 controller(self, tick, got)
         return run(self.emu_bus, self.core, self.sched, duration_s=duration_s, on_tick=hook, **kw)
+
+    def _receive(self, n: int) -> list[Rx]:
+        """The *n* frames the emulator sent this tick (the controller's own are skipped)."""
+        got: list[Rx] = []
+        while len(got) < n:
+            m = self.bus.recv(timeout=FRAME_GUARD_S)
+            assert m is not None, f"{n - len(got)} of {n} frames sent at tick {self.core.index} " \
+                f"did not arrive on {self.transport}"
+            if m.is_extended_id or m.arbitration_id not in CONTROLLER_IDS:
+                got.append(Rx(self.core.index, m))
+        return got
 
     # views --------------------------------------------------------------------------------
     def of(self, t: MsgType) -> list[Rx]:
@@ -103,11 +128,15 @@ class Bench:
 
 
 @pytest.fixture
-def bench_factory():
+def bench_factory(transport: Transport):
+    """Benches on the test's transport, one on the bus at a time: a new one (the run under
+    test after a reference run) closes the earlier ones' buses, whose frames stay readable."""
     made: list[Bench] = []
 
     def make(cfg: PlantConfig | None = None, **kw) -> Bench:
-        b = Bench(cfg or make_cfg(), **kw)
+        for earlier in made:
+            earlier.close()
+        b = Bench(cfg or make_cfg(), transport, **kw)
         made.append(b)
         return b
 
@@ -661,7 +690,7 @@ def test_closed_loop_with_the_controller_reproduces_the_offline_simulation(bench
                 fr = codec.decode(out)
                 if isinstance(fr, codec.ForceCommand):
                     forces.append(fr.force)
-                bench.bus.send(out)
+                bench.send(out)
 
     b.run(1.5, controller=controller)
     enc = dict(b.decoded(MsgType.ENCODER))
