@@ -1,4 +1,9 @@
-"""otsm-trace record / report: a scripted run on the virtual bus, known latencies, killed recorders."""
+"""otsm-trace record / report: a scripted run over a bus, known latencies, killed recorders.
+
+The recordings over a bus run on both transports (the ``transport`` fixture,
+tests/support/transport.py): python-can's ``virtual`` bus and SocketCAN (vcan, marked
+``vcan``), where the recorder reads the socket itself with kernel timestamps.
+"""
 
 from __future__ import annotations
 
@@ -10,25 +15,21 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import can
 import jsonschema
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
+from support.transport import Transport
 from test_trace_helpers import NS, T0_NS, closed_loop, write_trace
 
 from otsm_rt import codec, laws
 from otsm_rt.codec import AliveCounter, MsgType
 from otsm_tools.trace import cli as trace
 from otsm_tools.trace.mcap_io import TraceReader
-from otsm_tools.trace.record import BusSource, Recorder, load_config_file
+from otsm_tools.trace.record import Recorder, load_config_file, open_source
 from otsm_tools.trace.report import report_dict
-
-
-def chan() -> str:
-    return f"otsm-trace-{uuid.uuid4().hex[:8]}"
 
 
 def read_all(path: Path) -> dict[str, list[tuple[int, dict]]]:
@@ -107,14 +108,14 @@ def _script(node: int) -> tuple[list[can.Message], dict[str, int]]:
     return msgs, expect
 
 
-def test_record_scripted_run_on_virtual_bus(tmp_path: Path) -> None:
-    ch = chan()
+def test_record_scripted_run_over_the_bus(tmp_path: Path, transport: Transport) -> None:
+    ch = transport.channel
     cfg_file = tmp_path / "controller.yaml"
     cfg_file.write_text(CONTROLLER_YAML)
     node = 2
     out = tmp_path / "run.mcap"
-    rx_bus = can.Bus(interface="virtual", channel=ch, receive_own_messages=False)
-    rec = Recorder(out, source=BusSource(rx_bus), interface="virtual", channel=ch,
+    rx_bus, source = open_source(transport.kind, ch, "software")
+    rec = Recorder(out, source=source, interface=transport.kind, channel=ch,
                    configs=[load_config_file(cfg_file)], meta={"operator": "ci", "run": "7"},
                    chunk_size=2048)
     result_box: list = []
@@ -122,7 +123,7 @@ def test_record_scripted_run_on_virtual_bus(tmp_path: Path) -> None:
     th.start()
     assert rec.ready.wait(5)
     msgs, expect = _script(node)
-    with can.Bus(interface="virtual", channel=ch, receive_own_messages=False) as tx:
+    with transport.bus(receive_own_messages=False) as tx:
         for m in msgs:
             tx.send(m)
             time.sleep(0.0002)
@@ -186,7 +187,7 @@ def test_record_scripted_run_on_virtual_bus(tmp_path: Path) -> None:
     md = TraceReader(out)
     md.scan()
     meta = md.metadata
-    assert meta["recording"]["interface"] == "virtual"
+    assert meta["recording"]["interface"] == transport.kind
     assert meta["recording"]["channel"] == ch
     assert {"otsm-rt", "python-can", "mcap"} <= set(meta["versions"])
     assert meta["host"]["hostname"]
@@ -209,13 +210,13 @@ def test_record_scripted_run_on_virtual_bus(tmp_path: Path) -> None:
     assert rep["file"]["complete"] and not rep["file"]["truncated"]
 
 
-def test_cli_record_on_virtual_bus_in_thread(tmp_path: Path) -> None:
+def test_cli_record_over_the_bus_in_thread(tmp_path: Path, transport: Transport) -> None:
     """The CLI path (bus opened by otsm_rt.bus.open_bus), stopping at --duration."""
-    ch = chan()
+    ch = transport.channel
     out = tmp_path / "cli.mcap"
     rc: list[int] = []
     th = threading.Thread(target=lambda: rc.append(trace.main(
-        ["record", "--interface", "virtual", "--channel", ch, "--out", str(out),
+        ["record", "--interface", transport.kind, "--channel", ch, "--out", str(out),
          "--duration", "3", "--meta", "k=v"])))
     th.start()
     deadline = time.monotonic() + 5
@@ -223,7 +224,7 @@ def test_cli_record_on_virtual_bus_in_thread(tmp_path: Path) -> None:
         time.sleep(0.01)
     time.sleep(0.2)  # the file exists once the bus is open; give the rx thread its start
     enc = AliveCounter()
-    with can.Bus(interface="virtual", channel=ch) as tx:
+    with transport.bus() as tx:
         for k in range(20):
             tx.send(codec.encode(codec.Encoder(0.001 * k, 0.0, 0, enc.next()), 0))
     th.join(10)
