@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import uuid
-
 import can
 import pytest
+from support.transport import virtual_channel as chan
 
 from otsm_rt import codec
 from otsm_rt.bus import BusOpenError, open_bus, resolve_bus, send_final
 from otsm_rt.codec import MsgType
 from otsm_rt.config import BusConfig
-
-
-def chan() -> str:
-    return f"otsm-test-{uuid.uuid4().hex[:8]}"
-
 
 # ------------------------------------------------------------------------------ precedence
 CFG = BusConfig(interface="socketcan", channel="can0", bitrate=500000,
