@@ -716,3 +716,51 @@ def test_cantools_dump_cli_opens_the_dbc():
                          capture_output=True, text=True, check=True)  # fmt: skip
     for name in codec.MESSAGE_NAMES.values():
         assert f"Name:           {name}" in out.stdout
+
+
+def test_every_dbc_value_table_is_a_codec_enum_or_bit_set(db):
+    """Every VAL_ table, bit masks and booleans included, against the codec's definitions: a
+    member renamed or added on either side fails here (names and values)."""
+    from otsm_rt.laws import Regime
+    from plant_emulator.emulator import ENCODER_CLIPPED
+
+    def bits(flag, zero):
+        return {0: zero} | {int(b): b.name for b in flag}
+
+    safe = {0: "DRIVING", 1: "SAFE"}
+    expected = {
+        ("Control", "Command"): {int(c): c.name for c in ControlCmd},
+        ("Control", "Target"): {int(t): t.name for t in (Target.CONTROLLER, Target.EMULATOR,
+                                                         Target.ALL)},
+        ("Encoder", "Status"): bits(EmuFlag, "OK") | {ENCODER_CLIPPED: "CLIPPED"},
+        ("ForceCommand", "Safe"): safe,
+        ("ForceCommand", "Fault"): {0: "OK", 1: "FAULT"},
+        ("ControllerStatus", "State"): {int(s): s.name for s in State},
+        ("ControllerStatus", "Faults"): bits(Fault, "NONE"),
+        ("ControllerStatus", "Regime"): {int(r): r.name for r in Regime},
+        ("ControllerStatus", "Safe"): safe,
+        ("ControllerRejects", "Reason"): {int(r): r.name for r in Reject},
+        ("EmulatorStatus", "State"): {int(s): s.name for s in EmuState},
+        ("EmulatorStatus", "Flags"): bits(EmuFlag, "NONE"),
+        ("EmulatorFaults", "Kind"): {int(k): k.name for k in FaultKind},
+    }
+    tables = {(m.name, s.name): {int(k): str(v) for k, v in s.choices.items()}
+              for m in db.messages for s in m.signals if s.choices}
+    assert tables == expected
+    # a bit-set table names single bits only, and every bit the codec accepts has a name
+    assert sum(k for k in tables[("ControllerStatus", "Faults")]) == codec._FAULT_MASK
+    assert sum(k for k in tables[("EmulatorStatus", "Flags")]) == codec._EMUFLAG_MASK
+    # ... and each boolean is a 1-bit signal
+    for msg, sig in (("ForceCommand", "Safe"), ("ForceCommand", "Fault"),
+                     ("ControllerStatus", "Safe")):
+        assert db.get_message_by_name(msg).get_signal_by_name(sig).length == 1
+
+
+def test_dbc_crc_and_counter_comments_name_the_e2e_scheme_and_data_ids(db):
+    for m in db.messages:
+        crc = m.get_signal_by_name("CRC").comment
+        cnt = m.get_signal_by_name("AliveCounter").comment
+        ids = " ".join(f"{d:02X}" for d in e2e.data_ids(m.frame_id))
+        assert f"data ids of id 0x{m.frame_id:03X} for counter 0..15: {ids}" in crc
+        assert "CRC-8-H2F" in crc and "bytes 1..7" in crc and "DataIDList[AliveCounter]" in crc
+        assert "wraps 15 -> 0" in cnt and "DataIDList[AliveCounter]" in cnt
