@@ -9,7 +9,8 @@ Subcommands (``otsm-trace <cmd> --help`` for the options):
   nodes' own counters; ``--json``, ``--plot DIR`` -- see :mod:`otsm_tools.trace.report`;
 * ``plot``    the paper's phase portrait and time series from a run;
 * ``replay``  recorded frames back onto a bus with their original relative timing;
-* ``info``    channels, counts, duration, metadata; ``export`` csv or candump log.
+* ``info``    channels, counts, duration, metadata; ``export`` csv or candump log;
+* ``dbc``     a DBC for several axes -- see :mod:`otsm_tools.trace.dbc`.
 
 Exit status: 0 success, 1 runtime failure, 2 bad input (missing/not-MCAP file, bad option,
 bad config, bus that cannot be opened).
@@ -437,6 +438,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--channel-name", help="channel in candump lines (default: the recorded one)")
     common(e)
     e.set_defaults(func=cmd_export)
+
+    from otsm_tools.trace.dbc import add_parser as add_dbc_parser
+
+    add_dbc_parser(sub)
     return p
 
 
