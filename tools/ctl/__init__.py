@@ -1,0 +1,1 @@
+"""``otsm-ctl``: run an axis from the shell (status, enable/disable/clear/stop, move, watch)."""

@@ -1,0 +1,7 @@
+"""`python -m otsm_tools.ctl`."""
+
+import sys
+
+from otsm_tools.ctl.cli import main
+
+sys.exit(main())
