@@ -495,3 +495,29 @@ def test_usage_errors_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["status", "--node", "64"])
 
+
+
+@pytest.mark.parametrize("argv", [["status", "--node", str(NODE)], ["watch"]])
+def test_live_views_redraw_until_ctrl_c_and_exit_0(axis, capsys, monkeypatch, argv):
+    """Not a tty here, so each refresh is a block of its own; Ctrl-C (here: raised by the
+    third wait for frames) ends the view with status 0."""
+    from otsm_tools.ctl.link import Link
+
+    wait_state(capsys, axis, lambda d: d["state"] == "READY", "READY")
+    real = Link.pump
+    refreshes = []
+
+    def pump(self, view, seconds, until=None, on_frame=None):
+        if until is None:  # the views' refresh wait
+            refreshes.append(seconds)
+            if len(refreshes) == 3:
+                raise KeyboardInterrupt
+        return real(self, view, seconds, until, on_frame)
+
+    monkeypatch.setattr(Link, "pump", pump)
+    live = ["--watch"] if argv[0] == "status" else []
+    rc, out, _ = run_ctl(capsys, [*argv, *live, "--interface", "virtual",
+                                  "--channel", axis.channel])
+    assert rc == 0
+    marker = "axis node" if argv[0] == "status" else "otsm-ctl watch"
+    assert out.count(marker) >= 2 and "\x1b[" not in out  # redrawn, as plain blocks
