@@ -49,6 +49,7 @@ from otsm_rt.bus import (
 )
 from otsm_rt.codec import ControlCmd, Fault, MsgType, Reject, State, Target
 from otsm_rt.config import ConfigError, ControllerConfig, load_controller_config
+from otsm_rt.regime import RegimeTracker
 from otsm_rt.stats import Ring
 
 __all__ = [
@@ -106,7 +107,7 @@ class ControllerCore:
         self.status_period = 1.0 / float(cfg.watchdog.status_rate_hz)
         self._law = laws.make_law(cfg.law, cfg.mass, cfg.force_bound)
         self._control = self._law.control
-        self.regime = laws.RegimeTracker(max(2, int(round(REGIME_WINDOW_S / self.period))))
+        self.regime = RegimeTracker(max(2, int(round(REGIME_WINDOW_S / self.period))))
         self.validator = validate.RxValidator(
             node, (MsgType.ENCODER, MsgType.SETPOINT, MsgType.CONTROL))
         self._enc_id = codec.frame_id(node, MsgType.ENCODER)

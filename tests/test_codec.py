@@ -571,11 +571,11 @@ def test_dbc_value_tables_are_the_enums(db):
     assert choices("ControllerStatus", "Regime")  # documented, see test below
 
 
-def test_dbc_regime_table_matches_the_laws_module_when_it_has_one(db):
-    laws = pytest.importorskip("otsm_rt.laws")
-    regime = getattr(laws, "Regime", None)
+def test_dbc_regime_table_matches_the_regime_module_when_it_has_one(db):
+    regimes = pytest.importorskip("otsm_rt.regime")
+    regime = getattr(regimes, "Regime", None)
     if regime is None:
-        pytest.skip("otsm_rt.laws has no Regime enum yet")
+        pytest.skip("otsm_rt.regime has no Regime enum yet")
     sig = db.get_message_by_name("ControllerStatus").get_signal_by_name("Regime")
     assert {int(k): str(v) for k, v in sig.choices.items()} == {r.value: r.name for r in regime}
     assert max(r.value for r in regime) <= codec.REGIME_MAX

@@ -17,10 +17,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from otsm_rt import codec, laws
+from otsm_rt import codec
 from otsm_rt.codec import ControlCmd, Fault, MsgType, Reject, State, Target
 from otsm_rt.config import ControllerConfig, LimitsConfig, WatchdogConfig
 from otsm_rt.controller import ControllerCore, LoopHooks, fault_names, run
+from otsm_rt.regime import Regime
 
 try:  # the emulator's plant model, when it exists; else a local double integrator
     from plant_emulator.plant import Plant
@@ -272,7 +273,7 @@ def test_closed_loop_through_the_core_converges(xi_kind):
     assert abs(plant.x) < 1e-2
     assert rig.core.state == State.ACTIVE and rig.core.faults == 0
     assert abs(rig.core.last_s) < 1e-2  # on the sliding surface
-    assert status_regimes[-1] == laws.Regime.SLIDING
+    assert status_regimes[-1] == Regime.SLIDING
 
 
 # ------------------------------------------------------------------------------ feedback loss

@@ -1,4 +1,4 @@
-"""Control laws and the regime classifier (otsm_rt.laws)."""
+"""Control laws (otsm_rt.laws) and the regime classifier (otsm_rt.regime)."""
 
 from __future__ import annotations
 
@@ -9,21 +9,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from otsm_rt import laws
-from otsm_rt.config import LawConfig
-from otsm_rt.laws import (
-    BangBangLaw,
-    NtsmLaw,
-    OtsmLaw,
+from otsm_rt import codec, laws
+from otsm_rt.config import ControllerConfig, LawConfig, SetpointConfig
+from otsm_rt.controller import ControllerCore
+from otsm_rt.laws import BangBangLaw, NtsmLaw, OtsmLaw, TsmLaw, make_law
+from otsm_rt.regime import (
     Regime,
     RegimeTracker,
     RegimeTrackerBatch,
-    TsmLaw,
     classify_regime,
-    make_law,
     regime_series,
-    shift,
-    sign,
 )
 
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True)
@@ -45,18 +40,42 @@ def any_law(draw):
 
 
 # ------------------------------------------------------------------------------- sign, shift
-def test_sign_is_zero_on_zero_and_nan():
-    assert sign(0.0) == 0.0 and sign(-0.0) == 0.0
-    assert sign(math.nan) == 0.0
-    assert sign(2.5) == 1.0 and sign(-1e-300) == -1.0
-    assert sign(math.inf) == 1.0 and sign(-math.inf) == -1.0
-    np.testing.assert_array_equal(
-        laws.sign_array([0.0, -0.0, np.nan, 3.0, -np.inf]), [0.0, 0.0, 0.0, 1.0, -1.0]
-    )
+#: (s, sign(s)) with the laws' convention sign(0) = sign(-0) = sign(NaN) = 0.
+SIGNS = [(0.0, 0.0), (-0.0, 0.0), (math.nan, 0.0), (2.5, 1.0), (-1e-300, -1.0), (3.0, 1.0),
+         (math.inf, 1.0), (-math.inf, -1.0)]
 
 
-def test_shift_regulates_the_error():
-    assert shift(1.5, -0.25, 0.5, 0.25) == (1.0, -0.5)
+@pytest.mark.parametrize("law", [OtsmLaw(0.6, 0.1, 2.0), BangBangLaw(0.1, 2.0),
+                                 TsmLaw(1.0, 0.1, 2.0), NtsmLaw(1.0, 5, 3, 0.1, 2.0)],
+                         ids=lambda law: law.kind)
+def test_sign_is_zero_on_zero_and_nan(law):
+    """u = -U sign(s), on the scalar and the array path, at states where s is exactly the value
+    (x2 = 0: s = x1; for TSM x1 = 0: s = x2)."""
+    values = np.array([v for v, _ in SIGNS])
+    zeros = np.zeros_like(values)
+    x1, x2 = (zeros, values) if law.kind == "tsm" else (values, zeros)
+    for a, b, (value, sgn) in zip(x1.tolist(), x2.tolist(), SIGNS, strict=True):
+        u, s = law.control(a, b)
+        assert s == value or (math.isnan(s) and math.isnan(value))
+        assert u == -2.0 * sgn
+    np.testing.assert_array_equal(law.control_array(x1, x2)[0], [-2.0 * g for _, g in SIGNS])
+
+
+def test_the_law_regulates_the_error_from_the_set_point():
+    """The controller feeds the law (x - x_ref, v - v_ref), not the state: here the unshifted
+    state would push the other way."""
+    cfg = ControllerConfig(mass=0.1, force_bound=1.0, period_s=1e-3,
+                           law=LawConfig(kind="otsm", alpha=0.6),
+                           setpoint=SetpointConfig(position=2.0, velocity=0.25))
+    core = ControllerCore(cfg, auto_enable=True)
+    msg = codec.encode(codec.Encoder(position=1.5, velocity=-0.25, counter=0), cfg.node_id)
+    x, v = codec.decode(msg).position, codec.decode(msg).velocity  # as the wire carries them
+    (cmd,) = core.on_message(msg, 0.0)
+    law = OtsmLaw(0.6, 0.1, 1.0)
+    u, s = law.control(x - 2.0, v - 0.25)
+    assert (x - 2.0, v - 0.25) == pytest.approx((-0.5, -0.5))
+    assert core.last_s == s and codec.decode(cmd).force == u == 1.0
+    assert law.control(x, v)[0] == -1.0
 
 
 # ------------------------------------------------------------------------------- bounded output
@@ -104,7 +123,7 @@ def test_otsm_surface_and_direction():
     for x1, x2 in [(-1.0, 0.0), (0.2, -3.0), (0.0, 1.5), (-0.05, 1.0)]:
         u, s = law.control(x1, x2)
         assert s == pytest.approx(x1 + c * x2 * abs(x2), rel=1e-15, abs=1e-300)
-        assert u == -1.0 * sign(s)
+        assert u == (-1.0 if s > 0 else 1.0 if s < 0 else 0.0)
     # exactly on the surface: u = 0 (sign(0) = 0), the only equilibrium is the origin
     x2 = 2.0
     assert law.control(-c * x2 * abs(x2), x2)[0] == 0.0

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from otsm_rt.config import load_scenario
-from otsm_rt.laws import Regime
+from otsm_rt.regime import Regime
 from otsm_tools.sim.engine import (
     METRIC_KEYS,
     batch_metrics,

@@ -21,6 +21,7 @@ from test_trace_helpers import NS, T0_NS, closed_loop, write_trace
 
 from otsm_rt import codec, laws
 from otsm_rt.codec import AliveCounter, MsgType
+from otsm_rt.regime import Regime
 from otsm_tools.trace import cli as trace
 from otsm_tools.trace.mcap_io import TraceReader
 from otsm_tools.trace.record import BusSource, Recorder, load_config_file
@@ -522,7 +523,7 @@ def test_derived_latency_matches_report(tmp_path: Path) -> None:
     assert rep["_series"]["0"]["lat_us"].tolist() == pytest.approx(live)
     assert rep["reaction_latency_us"]["p50"] == pytest.approx(420.0)
     assert rep["encoder_period_us"]["max"] == pytest.approx(1000.0)
-    assert topics["/axis0/command"][-1][1]["regime_name"] in {r.name for r in laws.Regime}
+    assert topics["/axis0/command"][-1][1]["regime_name"] in {r.name for r in Regime}
 
 
 def test_multiple_axes_get_their_own_channels(tmp_path: Path) -> None:

@@ -3,7 +3,7 @@
 The trace is the record of what really crossed the bus, so the bench judges the run from it —
 not from what the processes say about themselves: settling time and final error from the
 Encoder frames, |u| from the ForceCommand frames, the regime from (s, u) replayed through the
-same :class:`otsm_rt.laws.RegimeTracker` the daemon uses, latency/jitter/rejections from
+same :class:`otsm_rt.regime.RegimeTracker` the daemon uses, latency/jitter/rejections from
 :func:`otsm_tools.trace.report.report_dict`.
 """
 
@@ -24,6 +24,7 @@ def closed_loop_metrics(run: dict[str, Any], scenario: Any, tol: float) -> dict[
     says nothing about the control loop (``open_loop_tail_frames`` counts them).
     """
     from otsm_rt import laws
+    from otsm_rt.regime import RegimeTracker
     from otsm_tools.sim import engine as sim
 
     enc_t = np.asarray(run["enc_t"])
@@ -55,7 +56,7 @@ def closed_loop_metrics(run: dict[str, Any], scenario: Any, tol: float) -> dict[
         u = np.zeros_like(x1)
     law = laws.make_law(ctrl.law, ctrl.mass, ctrl.force_bound)
     s = law.surface_array(x1, x2)
-    tracker = laws.RegimeTracker()
+    tracker = RegimeTracker()
     regime = np.fromiter((tracker.update(float(si), float(ui)) for si, ui in zip(s, u, strict=True)),
                          dtype=np.int64, count=s.size)
     settle = sim.settling_time(t, x1, tol)

@@ -30,15 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from otsm_rt.laws import (
-    DEFAULT_REGIME_WINDOW,
-    Law,
-    OtsmLaw,
-    Regime,
-    RegimeTracker,
-    RegimeTrackerBatch,
-    make_law,
-)
+from otsm_rt.laws import Law, OtsmLaw, make_law
+from otsm_rt.regime import DEFAULT_REGIME_WINDOW, Regime, RegimeTracker, RegimeTrackerBatch
 from plant_emulator.encoder import Encoder
 from plant_emulator.perturbations import build_perturbation
 from plant_emulator.plant import Plant, PlantBatch, clamp_force

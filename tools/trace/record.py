@@ -103,7 +103,7 @@ class _AxisState:
                  "safe", "cmd_fault", "counts")
 
     def __init__(self, model: AxisModel) -> None:
-        from otsm_rt import laws
+        from otsm_rt.regime import RegimeTracker
 
         self.model = model
         self.enc_t: list[int | None] = [None] * 16
@@ -111,7 +111,7 @@ class _AxisState:
         self.answered = [True] * 16
         self.last_enc_ns: int | None = None
         window = max(2, int(round(0.1 / model.period_s)))
-        self.tracker = laws.RegimeTracker(window)
+        self.tracker = RegimeTracker(window)
         self.sp_pos = model.setpoint_position
         self.sp_vel = model.setpoint_velocity
         self.cstate: int | None = None

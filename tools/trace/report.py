@@ -348,7 +348,7 @@ def report_dict(
 
 def _regime_name(v: int) -> str:
     try:
-        from otsm_rt.laws import Regime
+        from otsm_rt.regime import Regime
 
         return enum_name(Regime, v)
     except ImportError:  # pragma: no cover

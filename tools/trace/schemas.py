@@ -59,8 +59,8 @@ def parse_decoded_topic(topic: str) -> tuple[int, MsgType] | None:
 
 def _regime_enum() -> type[Enum] | None:
     try:
-        from otsm_rt.laws import Regime
-    except ImportError:  # pragma: no cover - laws ships with otsm-rt
+        from otsm_rt.regime import Regime
+    except ImportError:  # pragma: no cover - regime ships with otsm-rt
         return None
     return Regime
 
@@ -139,7 +139,7 @@ DERIVED: dict[MsgType, dict[str, tuple[str, str]]] = {
             "receive time minus that of the latest Encoder frame whose counter it answers",
         ),
         "s": ("number", "sliding variable at the answered Encoder frame"),
-        "regime": ("integer", "live regime estimate (otsm_rt.laws.RegimeTracker) from (s, u)"),
+        "regime": ("integer", "live regime estimate (otsm_rt.regime.RegimeTracker) from (s, u)"),
         "regime_name": ("string", "name of regime"),
     },
 }
