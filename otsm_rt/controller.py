@@ -1,4 +1,4 @@
-"""``otsm-controller``: encoder frames in, bounded force commands out, with watchdogs and a safe state.
+"""The controller: encoder frames in, bounded force commands out, with watchdogs and a safe state.
 
 Two halves, moteus/python-can style:
 
@@ -8,6 +8,9 @@ Two halves, moteus/python-can style:
 * :func:`run` -- the real-time loop, the only place with I/O: block in ``bus.recv`` until the next
   deadline, feed the core, hand what it returns to the socket at once, ping the systemd watchdog
   from the loop itself (a stalled loop stops the pings), survive bus errors.
+
+The ``otsm-controller`` process around them (command line, configuration, real time, signals)
+is :mod:`otsm_rt.cli`.
 
 Lifecycle (CiA 402 / ros2_control style)::
 
@@ -22,10 +25,7 @@ changes the output (no command answers it).
 
 from __future__ import annotations
 
-import argparse
 import math
-import os
-import sys
 import threading
 import time
 import traceback
@@ -34,35 +34,28 @@ from typing import Any
 
 import can
 
-from otsm_rt import codec, laws, rt, validate
+from otsm_rt import codec, laws, validate
 from otsm_rt import log as olog
 from otsm_rt.bus import (
     CAN_ERR_BUSOFF,
     CAN_ERR_CRTL,
     CAN_ERR_CRTL_ACTIVE,
     CAN_ERR_RESTARTED,
-    BusOpenError,
     describe,
-    open_bus,
-    resolve_bus,
     send_final,
 )
 from otsm_rt.codec import ControlCmd, Fault, MsgType, Reject, State, Target
-from otsm_rt.config import ConfigError, ControllerConfig, load_controller_config
+from otsm_rt.config import ControllerConfig
 from otsm_rt.regime import RegimeTracker
 from otsm_rt.stats import Ring
 
 __all__ = [
     "ControllerCore",
     "LoopHooks",
-    "build_parser",
     "fault_names",
-    "install_signal_handlers",
-    "main",
     "run",
 ]
 
-PROG = "otsm-controller"
 LATENCY_RING = 1 << 16          # ~65 s of 1 kHz samples (512 KiB, allocated once)
 REGIME_WINDOW_S = 0.2           # RegimeTracker window (samples = this / period)
 MAX_RECV_TIMEOUT_S = 0.1        # upper bound on one bus.recv: stop/signal latency
@@ -734,7 +727,7 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
                     notifier.status(core.status_line())
             if on_iter is not None:
                 on_iter()
-    except KeyboardInterrupt:  # run() used without install_signal_handlers()
+    except KeyboardInterrupt:  # run() used without rt.install_stop_handlers()
         core.request_stop("KeyboardInterrupt")
     except BaseException as exc:  # a bug in the loop itself: still end with the safe command
         crashed = exc
@@ -783,107 +776,3 @@ def _recover(bus: can.BusABC, core: ControllerCore, reopen: Callable[[], can.Bus
         return bus, True, backoff_i + 1
     core.on_bus_reopened(describe(new))
     return new, False, 0
-
-
-# ====================================================================== CLI
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=PROG,
-        description="OTSM controller daemon: Encoder frames in, bounded ForceCommand out.")
-    p.add_argument("--config", required=True, metavar="FILE", help="controller YAML file")
-    p.add_argument("--channel", help="CAN channel (over $CAN_CHANNEL and bus.channel)")
-    p.add_argument("--interface", help="python-can interface, e.g. socketcan, virtual")
-    p.add_argument("--auto-enable", action="store_true",
-                   help="go ACTIVE on the first valid feedback and after a cleared fault")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key, e.g. --set law.alpha=0.5 (repeatable)")
-    p.add_argument("--log-level", default=os.environ.get("OTSM_LOG_LEVEL", "info"),
-                   help="debug, info, warning, error (default: info)")
-    p.add_argument("--duration", type=float, metavar="S",
-                   help="stop cleanly after S seconds (benches, tests)")
-    p.add_argument("--no-rt", action="store_true",
-                   help="skip the real-time setup (SCHED_FIFO, mlockall, affinity, gc policy)")
-    return p
-
-
-install_signal_handlers = rt.install_stop_handlers
-
-
-def _error(text: str) -> int:
-    print(f"{PROG}: error: {text}", file=sys.stderr)
-    return 2
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``otsm-controller``. 0 = clean stop, 2 = bad config or bus cannot open."""
-    args = build_parser().parse_args(argv)
-    try:
-        olog.configure(args.log_level)
-    except ValueError as exc:
-        return _error(f"--log-level: {exc}")
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        return _error(f"--duration: must be a positive number of seconds, got {args.duration}")
-    # Config first: a bad file must exit before anything touches the bus.
-    try:
-        cfg = load_controller_config(args.config, args.set)
-    except ConfigError as exc:
-        return _error(str(exc))
-    from otsm_rt import sdnotify
-
-    notifier = sdnotify.Notifier(unset_environment=True)
-    spec = resolve_bus(cfg.bus, args.interface, args.channel)
-    try:
-        bus = open_bus(cfg.bus, args.interface, args.channel, node_id=cfg.node_id)
-    except BusOpenError as exc:
-        return _error(str(exc))
-    olog.event(_log, "bus_open", bus=describe(bus), interface=spec.interface,
-               channel=spec.channel, source=spec.source, config=cfg.source or args.config)
-    if args.no_rt:
-        olog.event(_log, "realtime", skipped="--no-rt")
-    else:
-        rt.setup_realtime(cfg.realtime, _log)  # logs event=realtime with what it got
-    if notifier.enabled:
-        addr = notifier.address
-        if isinstance(addr, bytes):
-            addr = "@" + addr[1:].decode(errors="replace")
-        olog.event(_log, "sd_notify", socket=addr,
-                   watchdog_interval_s=notifier.watchdog_interval_s,
-                   watchdog=notifier.watchdog_reason or "on")
-    stop = threading.Event()
-    restore = install_signal_handlers(stop)
-    core = ControllerCore(cfg, auto_enable=args.auto_enable, log=_log)
-
-    def reopen() -> can.BusABC:
-        return open_bus(cfg.bus, args.interface, args.channel, node_id=cfg.node_id)
-
-    cpu0 = time.process_time()
-    t0 = time.monotonic()
-    try:
-        with rt.GcGuard(cfg.realtime.gc if not args.no_rt else "off"):
-            rc = run(bus, core, notifier, duration=args.duration, stop=stop, reopen=reopen)
-    finally:
-        restore()
-    wall_s = time.monotonic() - t0
-    cpu_s = time.process_time() - cpu0
-    st = core.stats()
-    lat = st.pop("latency_us")
-    olog.event(_log, "stats", cycles=st["cycles"], commands=st["commands"],
-               safe_commands=st["safe_commands"], rejected=st["rejected_total"],
-               rejected_by_reason=",".join(f"{k}:{v}" for k, v in
-                                           st["rejected_by_reason"].items()) or "none",
-               lost_frames=st["lost_frames"], error_frames=st["error_frames"],
-               send_failures=st["send_failures"], faults=st["faults"],
-               latency_p50_us=_r(lat["p50"]), latency_p99_us=_r(lat["p99"]),
-               latency_p999_us=_r(lat["p999"]), latency_max_us=_r(lat["max_all"]),
-               cpu_percent=round(100.0 * cpu_s / wall_s, 2) if wall_s > 0 else None,
-               wall_s=round(wall_s, 3))
-    notifier.close()
-    return rc
-
-
-def _r(x: float | None) -> float | None:
-    return None if x is None else round(x, 1)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -16,6 +16,9 @@ Configuration sources, and how ``--scenario`` merges with ``--config``:
 * ``--period-us`` overrides the period wherever it comes from; the fault flags override single
   keys of ``faults`` (``--silent-at`` without ``--silent-for``: silent for the rest of the run).
 
+The process steps (configuration before the bus, real time, signals, sd_notify, exit codes) are
+:class:`otsm_rt.daemon.Daemon`'s; :class:`PlantDaemon` adds the emulator's core and loop.
+
 Exit status: 0 after ``--duration`` or SIGTERM/SIGINT, with one final stats line on stdout
 (``event=stats ticks=... missed_periods=... lateness_p50_us=...``); 2 for a bad configuration or
 command line (the message names the file and key, or the flag) and when the bus cannot be opened.
@@ -28,13 +31,12 @@ import dataclasses
 import math
 import os
 import sys
-import threading
-import time
 from collections.abc import Sequence
 from typing import Any
 
-from otsm_rt import rt
+from otsm_rt import log as olog
 from otsm_rt.config import ConfigError, PlantConfig, load_plant_config, load_scenario
+from otsm_rt.daemon import Daemon
 
 PROG = "otsm-plant"
 
@@ -200,102 +202,86 @@ def build_config(args: argparse.Namespace) -> tuple[PlantConfig, str | None]:
 
 
 # ----------------------------------------------------------------------------------------------
-install_signal_handlers = rt.install_stop_handlers
+class PlantDaemon(Daemon):
+    """``otsm-plant`` on the daemon skeleton (:class:`otsm_rt.daemon.Daemon`)."""
 
+    prog = PROG
+    logger_name = "otsm.plant"
+    cfg: PlantConfig
+    scenario: str | None = None
+    core: Any = None  # plant_emulator.emulator.EmulatorCore
 
-def _error(text: str) -> int:
-    print(f"{PROG}: error: {text}", file=sys.stderr, flush=True)
-    return 2
+    def build_parser(self) -> argparse.ArgumentParser:
+        return build_parser()
+
+    def load_config(self, args: argparse.Namespace) -> PlantConfig:
+        cfg, self.scenario = build_config(args)
+        return cfg
+
+    def _kernel_filters(self) -> bool:
+        # Kernel filters only where the kernel filters (SocketCAN): python-can's software filter
+        # makes recv(timeout=0) return None at the first non-matching frame, which would end the
+        # non-blocking drain early. The core ignores other ids itself.
+        return self.spec.interface == "socketcan"
+
+    def bus_options(self) -> dict[str, Any]:
+        from otsm_rt.codec import MsgType
+
+        kernel = self._kernel_filters()
+        return {"node_id": self.cfg.node_id if kernel else None,
+                "filter_types": (MsgType.FORCE_COMMAND,) if kernel else None}
+
+    def bus_fields(self) -> dict[str, Any]:
+        return {"kernel_filters": self._kernel_filters()}
+
+    def prepare(self) -> None:
+        from plant_emulator.emulator import DEFAULT_RING, EmulatorCore
+
+        cfg, args = self.cfg, self.args
+        ring = DEFAULT_RING
+        if args.duration is not None:
+            ring = min(MAX_RING, max(ring, math.ceil(args.duration / cfg.period_s) + 1))
+        core = self.core = EmulatorCore(cfg, ring_capacity=ring)
+        faults = {k: v for k, v in dataclasses.asdict(cfg.faults).items()
+                  if v not in (0, 0.0, False, None) and k != "flood_id"}
+        olog.event(self.log, "start", node_id=cfg.node_id,
+                   period_us=round(cfg.period_s * 1e6, 3), scenario=self.scenario,
+                   config=cfg.source, integrator=cfg.integrator,
+                   perturbation=core.perturbation.name, seed=cfg.seed,
+                   command_timeout_periods=cfg.command_timeout_periods,
+                   sched=self.realtime.sched if self.realtime else "unchanged",
+                   faults=",".join(f"{k}={v}" for k, v in faults.items()) or "none")
+
+    def serve(self) -> int:
+        from otsm_rt.clock import MonotonicClock, PeriodicScheduler
+        from plant_emulator.emulator import run
+
+        cfg = self.cfg
+        self.notifier.ready(f"running node={cfg.node_id} period_us={cfg.period_s * 1e6:g} "
+                            f"scenario={self.scenario or '-'}")
+        # the grid starts one period from now: after the gc freeze, not before it
+        scheduler = PeriodicScheduler.from_period_s(cfg.period_s, MonotonicClock())
+        run(self.bus, self.core, scheduler, duration_s=self.args.duration, stop=self.stop,
+            notifier=self.notifier)
+        return 0
+
+    def finish(self) -> None:
+        from otsm_rt.bus import send_final
+
+        self.notifier.stopping()
+        send_final(self.bus, self.core.stop())
+
+    def report(self, usage: dict[str, Any]) -> None:
+        from plant_emulator.emulator import format_stats
+
+        summary = self.core.summary()
+        summary.update(usage)
+        print(format_stats(summary), flush=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``otsm-plant``: 0 = clean stop, 2 = bad config/flags or no bus."""
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as e:  # argparse: --help (0) or a usage error (2)
-        return int(e.code or 0) if not isinstance(e.code, str) else 2
-    from otsm_rt import log as olog
-
-    try:
-        olog.configure(args.log_level)
-    except ValueError as exc:
-        return _error(f"--log-level: {exc}")
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        return _error(f"--duration: must be a positive number of seconds, got {args.duration:g}")
-    # Configuration first: a bad file exits before anything touches the bus.
-    try:
-        cfg, scenario = build_config(args)
-    except ConfigError as exc:
-        return _error(str(exc))
-
-    from otsm_rt import sdnotify
-    from otsm_rt.bus import BusOpenError, describe, open_bus, resolve_bus, send_final
-    from otsm_rt.clock import MonotonicClock, PeriodicScheduler
-    from otsm_rt.codec import MsgType
-    from plant_emulator.emulator import DEFAULT_RING, EmulatorCore, format_stats, run
-
-    logger = olog.get_logger("otsm.plant")
-    notifier = sdnotify.Notifier(unset_environment=True)
-    spec = resolve_bus(cfg.bus, args.interface, args.channel)
-    # Kernel filters only where the kernel filters (SocketCAN): python-can's software filter
-    # makes recv(timeout=0) return None at the first non-matching frame, which would end the
-    # non-blocking drain early. The core ignores other ids itself.
-    kernel = spec.interface == "socketcan"
-    try:
-        bus = open_bus(cfg.bus, args.interface, args.channel,
-                       node_id=cfg.node_id if kernel else None,
-                       filter_types=(MsgType.FORCE_COMMAND,) if kernel else None)
-    except BusOpenError as exc:
-        return _error(str(exc))
-    olog.event(logger, "bus_open", bus=describe(bus), interface=spec.interface,
-               channel=spec.channel, source=spec.source, kernel_filters=kernel)
-    try:
-        if cfg.realtime.enabled:
-            report = rt.setup_realtime(cfg.realtime, logger)
-            gc_mode = cfg.realtime.gc
-        else:
-            olog.event(logger, "realtime", skipped="--no-rt" if args.no_rt
-                       else "realtime.enabled=false")
-            report = None
-            gc_mode = "off"
-        ring = DEFAULT_RING
-        if args.duration is not None:
-            ring = min(MAX_RING, max(ring, math.ceil(args.duration / cfg.period_s) + 1))
-        core = EmulatorCore(cfg, ring_capacity=ring)
-        faults = {k: v for k, v in dataclasses.asdict(cfg.faults).items()
-                  if v not in (0, 0.0, False, None) and k != "flood_id"}
-        olog.event(logger, "start", node_id=cfg.node_id, period_us=round(cfg.period_s * 1e6, 3),
-                   scenario=scenario, config=cfg.source, integrator=cfg.integrator,
-                   perturbation=core.perturbation.name, seed=cfg.seed,
-                   command_timeout_periods=cfg.command_timeout_periods,
-                   sched=report.sched if report else "unchanged",
-                   faults=",".join(f"{k}={v}" for k, v in faults.items()) or "none")
-        stop = threading.Event()
-        restore = install_signal_handlers(stop)
-        cpu0 = time.process_time()
-        t0 = time.monotonic()
-        try:
-            notifier.ready(f"running node={cfg.node_id} period_us={cfg.period_s * 1e6:g} "
-                           f"scenario={scenario or '-'}")
-            with rt.GcGuard(gc_mode):
-                # the grid starts one period from now: after the gc freeze, not before it
-                scheduler = PeriodicScheduler.from_period_s(cfg.period_s, MonotonicClock())
-                run(bus, core, scheduler, duration_s=args.duration, stop=stop,
-                    notifier=notifier)
-        finally:
-            restore()
-            notifier.stopping()
-            send_final(bus, core.stop())
-            wall = time.monotonic() - t0
-            cpu = time.process_time() - cpu0
-            summary = core.summary()
-            summary["cpu_percent"] = round(100.0 * cpu / wall, 2) if wall > 0 else None
-            summary["wall_s"] = round(wall, 3)
-            print(format_stats(summary), flush=True)
-    finally:
-        bus.shutdown()
-        notifier.close()
-    return 0
+    return PlantDaemon().main(argv)
 
 
 if __name__ == "__main__":

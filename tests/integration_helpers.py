@@ -334,7 +334,7 @@ class Bench:
             CHANNEL, "--out", str(self.mcap), "--config", str(cpath), "--config", str(ppath),
             "--meta", f"scenario={scn.name}"], out)
         self.controller = Child("controller", [
-            py, "-m", "otsm_rt.controller", "--config", str(cpath), "--interface", "socketcan",
+            py, "-m", "otsm_rt.cli", "--config", str(cpath), "--interface", "socketcan",
             "--channel", CHANNEL, "--auto-enable", *RT_FLAGS, *controller_args], out)
         self.plant = Child("plant", [
             py, "-m", "plant_emulator", "--config", str(ppath), "--interface", "socketcan",

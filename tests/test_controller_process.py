@@ -28,9 +28,10 @@ import pytest
 
 from otsm_rt import codec
 from otsm_rt.bus import open_bus
+from otsm_rt.cli import main
 from otsm_rt.codec import ControlCmd, Fault, MsgType, Reject, State
 from otsm_rt.config import ControllerConfig, load_controller_config
-from otsm_rt.controller import ControllerCore, LoopHooks, main, run
+from otsm_rt.controller import ControllerCore, LoopHooks, run
 from otsm_rt.sdnotify import Notifier
 
 try:
@@ -142,7 +143,7 @@ class Daemon:
         if self.watchdog_usec:
             env["WATCHDOG_USEC"] = str(self.watchdog_usec)
         if self.kind == "socketcan":
-            args = [sys.executable, "-m", "otsm_rt.controller", "--config", str(CONFIG),
+            args = [sys.executable, "-m", "otsm_rt.cli", "--config", str(CONFIG),
                     "--interface", "socketcan", "--channel", self.channel, "--auto-enable",
                     "--no-rt", "--log-level", "info"]
             for o in self.overrides:
@@ -511,7 +512,7 @@ def write_cfg(tmp_path: Path, text: str) -> Path:
 def test_bad_config_exits_2_naming_the_key_before_touching_the_bus(tmp_path):
     bad = write_cfg(tmp_path, CONFIG.read_text().replace("alpha: 0.6", "alpha: -0.6"))
     # socketcan on vcan0: if the bus were opened first, the error would be about the bus
-    r = subprocess.run([sys.executable, "-m", "otsm_rt.controller", "--config", str(bad),
+    r = subprocess.run([sys.executable, "-m", "otsm_rt.cli", "--config", str(bad),
                         "--interface", "socketcan", "--channel", "otsmnope0"],
                        cwd=REPO, capture_output=True, text=True, timeout=60,
                        env=dict(os.environ, PYTHONPATH=str(REPO)))

@@ -306,7 +306,7 @@ def test_default_scenario_exists():
 
 
 @pytest.mark.parametrize(("module", "argv"), [
-    ("otsm_rt.controller", ["--config", "/etc/otsm/axis0.yaml", "--channel", "can0",
+    ("otsm_rt.cli", ["--config", "/etc/otsm/axis0.yaml", "--channel", "can0",
                             "--interface", "socketcan"]),
     ("plant_emulator.cli", ["--config", "/etc/otsm/plant.yaml", "--scenario", "friction",
                             "--channel", "vcan0"]),

@@ -128,7 +128,7 @@ def child_configs(args: argparse.Namespace, cpath: Path, ppath: Path) -> tuple[A
     process starts (not as "plant did not become ready" later), and ``--bus virtual``, which runs
     the cores in threads, needs the same effective configuration the processes would use.
     """
-    from otsm_rt import controller as ctl
+    from otsm_rt import cli as controller_cli
     from otsm_rt.config import ConfigError, load_controller_config
     from plant_emulator import cli as plant_cli
 
@@ -139,7 +139,7 @@ def child_configs(args: argparse.Namespace, cpath: Path, ppath: Path) -> tuple[A
             raise UsageError(f"{flag}: {' '.join(extra)}: not accepted by {parser.prog} "
                              "(its message is above)") from None
 
-    cargs = parse(ctl.build_parser(), "--controller-arg", list(args.controller_arg))
+    cargs = parse(controller_cli.build_parser(), "--controller-arg", list(args.controller_arg))
     pargs = parse(plant_cli.build_parser(), "--plant-arg", list(args.plant_arg))
     pargs.config = str(ppath)
     try:
@@ -360,7 +360,7 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
                                   "socketcan", "--channel", args.channel, "--out", str(mcap),
                                   "--config", str(cpath), "--config", str(ppath),
                                   "--meta", f"scenario={scenario.name}"], out)
-    controller = Child("controller", [py, "-m", "otsm_rt.controller", "--config", str(cpath),
+    controller = Child("controller", [py, "-m", "otsm_rt.cli", "--config", str(cpath),
                                       "--interface", "socketcan", "--channel", args.channel,
                                       "--auto-enable", *rt, *args.controller_arg, *extra_c],
                        out)
