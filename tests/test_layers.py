@@ -1,0 +1,36 @@
+"""The layers' import contracts, each checked in a fresh interpreter (this test process has long
+imported everything the other tests use, so its ``sys.modules`` proves nothing)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def modules_after(code: str) -> set[str]:
+    """``sys.modules`` of a new interpreter after running *code*."""
+    r = subprocess.run([sys.executable, "-c", f"{code}\nimport sys\nprint(*sorted(sys.modules))"],
+                       cwd=REPO, capture_output=True, text=True, timeout=120, check=True)
+    return set(r.stdout.split())
+
+
+def test_the_controller_daemon_does_not_load_numpy():
+    """numpy costs the daemon import time, a thread and memory locked by mlockall, and nothing
+    it runs needs it: the laws' and the regime tracker's array forms import it on first use."""
+    mods = modules_after("import otsm_rt.controller, otsm_rt.cli")
+    assert {"otsm_rt.controller", "otsm_rt.cli", "otsm_rt.daemon", "otsm_rt.laws",
+            "otsm_rt.regime", "can"} <= mods  # the imports really ran
+    assert "numpy" not in mods
+
+
+def test_otsm_rt_imports_nothing_above_it():
+    """otsm_rt (the controller side) must not import plant_emulator or the tools."""
+    mods = modules_after(
+        "import pkgutil, importlib, otsm_rt\n"
+        "for m in pkgutil.walk_packages(otsm_rt.__path__, 'otsm_rt.'):\n"
+        "    importlib.import_module(m.name)")
+    assert {"otsm_rt.cli", "otsm_rt.daemon", "otsm_rt.regime", "otsm_rt.rt"} <= mods
+    assert not {m for m in mods if m.split(".")[0] in ("plant_emulator", "otsm_tools")}
