@@ -10,12 +10,14 @@ backend fills in ``_recv_internal``); a daemon subclasses :class:`Daemon` and fi
    :class:`~otsm_rt.config.ConfigError` exits 2 with its ``FILE: key: message``;
 4. the bus (:meth:`~Daemon.open_bus`): a :class:`~otsm_rt.bus.BusOpenError` exits 2 naming
    interface and channel; then ``event=bus_open``;
-5. real time: :func:`otsm_rt.rt.setup_realtime` unless ``--no-rt``; the gc guard around the loop
+5. :meth:`~Daemon.prepare`: build the core -- *before* real time, so that what it imports and
+   allocates is in place first: a thread an import starts (numpy's OpenBLAS pool) would
+   inherit SCHED_FIFO and, spinning, starve a one-CPU machine;
+6. real time: :func:`otsm_rt.rt.setup_realtime` unless ``--no-rt``; the gc guard around the loop
    applies ``realtime.gc`` only where real time is on (``--no-rt`` or ``realtime.enabled:
    false``: gc left alone);
-6. one :class:`~otsm_rt.sdnotify.Notifier` for the loop's READY/WATCHDOG/STATUS/STOPPING
-   (``event=sd_notify`` when systemd gave a socket);
-7. :meth:`~Daemon.prepare` (the core), SIGTERM/SIGINT set :attr:`Daemon.stop`;
+7. one :class:`~otsm_rt.sdnotify.Notifier` for the loop's READY/WATCHDOG/STATUS/STOPPING
+   (``event=sd_notify`` when systemd gave a socket); SIGTERM/SIGINT set :attr:`Daemon.stop`;
 8. :meth:`~Daemon.serve` (the loop) under the gc guard; then, also when it raised,
    :meth:`~Daemon.finish` (the last frames) and :meth:`~Daemon.report` (the one final stats
    line, with the process's CPU share); the bus is shut down and the notifier closed.
@@ -92,7 +94,7 @@ class Daemon:
         return {}
 
     def prepare(self) -> None:
-        """After the real-time setup, before the loop: build the core, log the start."""
+        """Build the core (and import what the loop needs), before the real-time setup."""
 
     def serve(self) -> int:
         """Run the loop until :attr:`stop` is set or ``--duration`` ends; the exit status."""
@@ -153,13 +155,13 @@ class Daemon:
             self.notifier.close()
 
     def _run(self) -> int:
+        self.prepare()
         gc_mode = self._setup_realtime()
         n = self.notifier
         if n.enabled:
             olog.event(self.log, "sd_notify", socket=n.address,
                        watchdog_interval_s=n.watchdog_interval_s,
                        watchdog=n.watchdog_reason or "on")
-        self.prepare()
         self.stop = threading.Event()
         restore = rt.install_stop_handlers(self.stop)
         cpu0 = time.process_time()

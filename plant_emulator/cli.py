@@ -235,13 +235,19 @@ class PlantDaemon(Daemon):
         return {"kernel_filters": self._kernel_filters()}
 
     def prepare(self) -> None:
-        from plant_emulator.emulator import DEFAULT_RING, EmulatorCore
+        from plant_emulator.emulator import DEFAULT_RING, EmulatorCore  # numpy: before real time
 
         cfg, args = self.cfg, self.args
         ring = DEFAULT_RING
         if args.duration is not None:
             ring = min(MAX_RING, max(ring, math.ceil(args.duration / cfg.period_s) + 1))
-        core = self.core = EmulatorCore(cfg, ring_capacity=ring)
+        self.core = EmulatorCore(cfg, ring_capacity=ring)
+
+    def serve(self) -> int:
+        from otsm_rt.clock import MonotonicClock, PeriodicScheduler
+        from plant_emulator.emulator import run
+
+        cfg, core = self.cfg, self.core
         faults = {k: v for k, v in dataclasses.asdict(cfg.faults).items()
                   if v not in (0, 0.0, False, None) and k != "flood_id"}
         olog.event(self.log, "start", node_id=cfg.node_id,
@@ -251,12 +257,6 @@ class PlantDaemon(Daemon):
                    command_timeout_periods=cfg.command_timeout_periods,
                    sched=self.realtime.sched if self.realtime else "unchanged",
                    faults=",".join(f"{k}={v}" for k, v in faults.items()) or "none")
-
-    def serve(self) -> int:
-        from otsm_rt.clock import MonotonicClock, PeriodicScheduler
-        from plant_emulator.emulator import run
-
-        cfg = self.cfg
         self.notifier.ready(f"running node={cfg.node_id} period_us={cfg.period_s * 1e6:g} "
                             f"scenario={self.scenario or '-'}")
         # the grid starts one period from now: after the gc freeze, not before it

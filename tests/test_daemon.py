@@ -183,11 +183,21 @@ def probe_main(p: Probe, *argv: str) -> int:
 
 
 def test_steps_run_in_order_and_signals_only_set_stop(tmp_path, monkeypatch):
+    """The core is built before the real-time setup: a thread started by an import in prepare
+    (numpy's OpenBLAS pool) must not inherit SCHED_FIFO."""
     monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
     p = Probe()
+    real_setup = rt.setup_realtime
+
+    def setup(cfg, log=None, system=None):
+        p.calls.append("setup_realtime")
+        return real_setup(cfg, log, system)  # realtime.enabled=false: changes nothing
+
+    monkeypatch.setattr(rt, "setup_realtime", setup)
     before = signal.getsignal(signal.SIGTERM)
     assert probe_main(p) == 7  # serve's status is the exit status
-    assert p.calls == ["load_config", "bus_options", "prepare", "serve", "finish", "report"]
+    assert p.calls == ["load_config", "bus_options", "prepare", "setup_realtime", "serve",
+                       "finish", "report"]
     assert p.stopped and p.handler_during is not before
     assert signal.getsignal(signal.SIGTERM) is before  # restored
     assert p.bus_open_at_report and p.bus._is_shutdown
