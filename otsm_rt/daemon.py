@@ -24,7 +24,8 @@ backend fills in ``_recv_internal``); a daemon subclasses :class:`Daemon` and fi
 
 Exit status: what :meth:`~Daemon.serve` returns (0 = clean stop), :data:`EXIT_USAGE` (2) for a
 bad command line, configuration or bus. The bus and sd_notify modules are imported after the
-configuration is read, so ``--help`` and a bad file answer before python-can is loaded.
+configuration is read: a daemon that defers its own heavy imports as well (the plant) answers
+``--help`` and a bad file before python-can is loaded.
 """
 
 from __future__ import annotations

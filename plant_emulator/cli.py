@@ -36,7 +36,7 @@ from typing import Any
 
 from otsm_rt import log as olog
 from otsm_rt.config import ConfigError, PlantConfig, load_plant_config, load_scenario
-from otsm_rt.daemon import Daemon
+from otsm_rt.daemon import EXIT_OK, Daemon
 
 PROG = "otsm-plant"
 
@@ -263,7 +263,7 @@ class PlantDaemon(Daemon):
         scheduler = PeriodicScheduler.from_period_s(cfg.period_s, MonotonicClock())
         run(self.bus, self.core, scheduler, duration_s=self.args.duration, stop=self.stop,
             notifier=self.notifier)
-        return 0
+        return EXIT_OK
 
     def finish(self) -> None:
         from otsm_rt.bus import send_final
