@@ -202,7 +202,7 @@ def bench_socketcan(channel: str, duration: float, rt: bool) -> dict:
     ns.bind("\0" + name)
     ns.settimeout(30.0)
     err = tempfile.TemporaryFile(mode="w+")
-    args = [sys.executable, "-m", "otsm_rt.controller", "--config",
+    args = [sys.executable, "-m", "otsm_rt.cli", "--config",
             str(repo / "config" / "controller.yaml"), "--interface", "socketcan", "--channel",
             channel, "--auto-enable", "--set", "watchdog.feedback_timeout_periods=50"]
     if not rt:
