@@ -721,7 +721,7 @@ def test_cantools_dump_cli_opens_the_dbc():
 def test_every_dbc_value_table_is_a_codec_enum_or_bit_set(db):
     """Every VAL_ table, bit masks and booleans included, against the codec's definitions: a
     member renamed or added on either side fails here (names and values)."""
-    from otsm_rt.laws import Regime
+    from otsm_rt.regime import Regime
     from plant_emulator.emulator import ENCODER_CLIPPED
 
     def bits(flag, zero):

@@ -43,7 +43,7 @@ from otsm_rt.codec import (
 from otsm_rt.config import load_controller_config, load_plant_config
 from otsm_rt.controller import ControllerCore
 from otsm_rt.controller import run as run_controller
-from otsm_rt.laws import Regime
+from otsm_rt.regime import Regime
 from otsm_rt.validate import RxValidator
 from otsm_tools.ctl.axis import (
     BusView,

@@ -50,7 +50,7 @@ from otsm_rt.codec import (
     State,
     Target,
 )
-from otsm_rt.laws import Regime
+from otsm_rt.regime import Regime
 from otsm_rt.stats import Ring
 
 __all__ = [
