@@ -333,6 +333,21 @@ class LimitsConfig:
         _set(self, "position_max", hi)
         _set(self, "velocity_max", vmax)
 
+    def violation(self, position: float, velocity: float) -> str | None:
+        """None inside the envelope, else what is violated, naming the key (for logs).
+
+        The one limits check (measured state and set points alike); NaN compares as no
+        violation, as every comparison with NaN is false.
+        """
+        lo, hi, vmax = self.position_min, self.position_max, self.velocity_max
+        if lo is not None and position < lo:
+            return f"position {position:g} below limits.position_min {lo:g}"
+        if hi is not None and position > hi:
+            return f"position {position:g} above limits.position_max {hi:g}"
+        if vmax is not None and abs(velocity) > vmax:
+            return f"|velocity| {abs(velocity):g} above limits.velocity_max {vmax:g}"
+        return None
+
 
 @dataclass(frozen=True)
 class WatchdogConfig:

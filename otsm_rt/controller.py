@@ -113,14 +113,14 @@ class ControllerCore:
         self._sp_id = codec.frame_id(node, MsgType.SETPOINT)
         self._ctl_id = codec.frame_id(node, MsgType.CONTROL)
         self._ids = frozenset((self._enc_id, self._sp_id, self._ctl_id))
-        lim = cfg.limits
-        self._pmin = lim.position_min
-        self._pmax = lim.position_max
-        self._vmax = lim.velocity_max
-        self.sp_position = float(cfg.setpoint.position)
-        self.sp_velocity = float(cfg.setpoint.velocity)
-        self._sp_t0: float | None = None  # start of a velocity ramp (first ACTIVE cycle)
-        self._x_ref_last = self.sp_position  # the ramp's reference at the last ACTIVE cycle
+        from otsm_rt.reference import Reference
+
+        self.limits = cfg.limits
+        self._violation = cfg.limits.violation
+        # x_ref(t) runs from the first frame handled in ACTIVE (encoder or new set point) and
+        # halts where the last encoder frame in ACTIVE used it (see otsm_rt.reference).
+        self.reference = Reference(cfg.setpoint.position, cfg.setpoint.velocity)
+        self._ref_used_at = now  # the last encoder frame that used the reference
         # lifecycle
         self.state = State.INIT
         self.faults = 0
@@ -366,24 +366,20 @@ class ControllerCore:
             if self.auto_enable:
                 self._set_state(_ACTIVE, "auto-enable")
             state = self.state
-        if ((self._pmin is not None and x < self._pmin)
-                or (self._pmax is not None and x > self._pmax)
-                or (self._vmax is not None and abs(v) > self._vmax)):
+        if self._violation(x, v) is not None:
             if not self.faults & _F_LIMIT:
+                lim = self.limits
                 self._fault(_F_LIMIT, "position/velocity limit", position=x, velocity=v,
-                            position_min=self._pmin, position_max=self._pmax,
-                            velocity_max=self._vmax)
+                            position_min=lim.position_min, position_max=lim.position_max,
+                            velocity_max=lim.velocity_max)
             state = self.state
         if state is _ACTIVE:
-            x_ref = self.sp_position
-            if self.sp_velocity != 0.0:
-                # A velocity set point is a ramp x_ref(t) = p + v*(t - t_set), as in otsm-sim:
-                # a constant x_ref with v_ref != 0 would ask for x1 -> 0 and x2 -> 0 at once.
-                if self._sp_t0 is None:
-                    self._sp_t0 = now
-                x_ref += self.sp_velocity * (now - self._sp_t0)
-                self._x_ref_last = x_ref
-            u, s = self._control(x - x_ref, v - self.sp_velocity)
+            ref = self.reference
+            if not ref.running:
+                ref.run(now)
+            self._ref_used_at = now
+            x1, x2 = ref.error(x, v, now)
+            u, s = self._control(x1, x2)
             if u != u or s != s:
                 # NaN u must never reach the wire; NaN s gives u = 0 by sign(NaN) := 0, which
                 # would be an *active* zero: an uncontrolled axis with no fault. Both: a bug.
@@ -412,24 +408,16 @@ class ControllerCore:
     def _on_setpoint(self, frame: Any, now: float) -> list[can.Message]:
         p = frame.position
         v = frame.velocity
-        bad = None
-        if self._pmin is not None and p < self._pmin:
-            bad = f"position {p:g} below limits.position_min {self._pmin:g}"
-        elif self._pmax is not None and p > self._pmax:
-            bad = f"position {p:g} above limits.position_max {self._pmax:g}"
-        elif self._vmax is not None and abs(v) > self._vmax:
-            bad = f"|velocity| {abs(v):g} above limits.velocity_max {self._vmax:g}"
+        ref = self.reference
+        bad = self._violation(p, v)
         if bad is not None:
             self.setpoint_rejected += 1
             olog.event(self.log, "setpoint_rejected", level="warning", reason=bad,
-                       kept_position=self.sp_position, kept_velocity=self.sp_velocity)
+                       kept_position=ref.position, kept_velocity=ref.velocity)
             return []
-        changed = p != self.sp_position or v != self.sp_velocity
-        self.sp_position = p
-        self.sp_velocity = v
-        if changed:
-            self._sp_t0 = now
-        if changed:
+        if ref.set(p, v, now):
+            if self.state is _ACTIVE:
+                ref.run(now)  # ACTIVE, no encoder frame since ENABLE yet: the ramp starts here
             self.regime.reset()  # a new reaching phase begins
             # A streamed trajectory must not flood the journal: at most one line per second.
             if now - self._sp_log_at >= SETPOINT_LOG_INTERVAL_S:
@@ -472,9 +460,7 @@ class ControllerCore:
         """CLEAR_FAULT: refused while a cause persists (out of limits, bus still failing)."""
         persisting = []
         x, v = self.last_position, self.last_velocity
-        if ((self._pmin is not None and x < self._pmin)
-                or (self._pmax is not None and x > self._pmax)
-                or (self._vmax is not None and abs(v) > self._vmax)):
+        if self._violation(x, v) is not None:
             persisting.append(f"LIMIT (position={x:g} velocity={v:g})")
         if self.bus_failing:
             persisting.append("BUS_OFF (bus still failing)")
@@ -549,11 +535,9 @@ class ControllerCore:
             return
         self.state = new
         self.revision += 1
-        if old == State.ACTIVE and self._sp_t0 is not None:
-            # Leaving ACTIVE halts a velocity ramp where it was (as a drive halts its profile on
-            # disable): re-enabling later resumes from there instead of jumping v*(time away).
-            self.sp_position = self._x_ref_last
-            self._sp_t0 = None
+        if old == State.ACTIVE:
+            # Halted where the controller last used it; the next ACTIVE frame resumes it.
+            self.reference.halt(self._ref_used_at)
         if new == State.ACTIVE:
             self.regime.reset()  # classify this activation only
         olog.event(self.log, "state", old=old.name, new=new.name, reason=reason)

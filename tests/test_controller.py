@@ -420,7 +420,7 @@ def test_foreign_ids_are_ignored_not_rejected():
 def test_setpoint_frames_shift_the_state():
     rig = active_rig()
     rig.setpoint(0.5)
-    assert rig.core.sp_position == pytest.approx(0.5)
+    assert rig.core.reference.position == pytest.approx(0.5)
     rig.tick()
     assert one_command(rig.encoder(0.4, 0.0)).force == U
     rig.tick()
@@ -463,7 +463,7 @@ def test_velocity_ramp_halts_while_not_active_and_resumes_where_it_was():
     for _ in range(500):  # 0.5 s away; feedback keeps flowing, axis at rest
         rig.tick()
         rig.encoder(halted_at, 0.0)
-    assert rig.core.sp_position == pytest.approx(halted_at)
+    assert rig.core.reference.origin == pytest.approx(halted_at)
     rig.control(ControlCmd.ENABLE)
     assert rig.core.state == State.ACTIVE
     rig.tick()
@@ -471,18 +471,79 @@ def test_velocity_ramp_halts_while_not_active_and_resumes_where_it_was():
     # v * 0.5 s it would be 0.4 behind that target and pushed forward instead.
     frames = rig.encoder(halted_at + 0.1, 1.0)
     assert one_command(frames).force == -U
-    assert rig.core.sp_position == pytest.approx(halted_at)
+    assert rig.core.reference.origin == pytest.approx(halted_at)
+
+
+def test_velocity_setpoint_received_in_ready_starts_its_ramp_at_enable():
+    """A set point that arrives while READY holds p until ACTIVE: the time spent in READY does
+    not count (today's bug was t0 at arrival, a jump of v * time-in-READY at ENABLE)."""
+    rig = Rig()
+    rig.encoder(-1.0, 0.0)
+    assert rig.core.state == State.READY
+    rig.setpoint(0.0, 1.0)
+    for _ in range(500):  # 0.5 s in READY, feedback flowing, axis at rest
+        rig.tick()
+        rig.encoder(0.0, 0.0)
+    assert rig.core.reference.at(rig.t) == 0.0
+    rig.control(ControlCmd.ENABLE)
+    rig.tick()
+    # 0.05 ahead of p, moving with v_ref: ahead of the fresh ramp (at p), pulled back. From a
+    # reference 0.5 further on, it would be 0.45 behind and pushed forward instead.
+    assert one_command(rig.encoder(0.05, 1.0)).force == -U
+    rig.tick()
+    assert rig.core.reference.at(rig.t) == pytest.approx(DT * 1.0)
+
+
+def test_velocity_setpoint_commands_follow_the_ramp_through_disable_and_enable():
+    """Closed loop on the core, set point (0, 0.1) by frame: every command is the law on the
+    error from the ramp, computed here independently -- running from the first ACTIVE frame,
+    halted over the DISABLE (READY) stretch, resumed from where it stopped -- and the axis ends
+    on the moving reference, not at p."""
+    v_ref = 0.1
+    rig = Rig()
+    plant = new_plant(-1.0)
+    rig.encoder(plant.x, plant.v)
+    rig.setpoint(0.0, v_ref)
+    rig.control(ControlCmd.ENABLE)
+    origin, t_run, t_used, active = 0.0, None, None, True
+    for k in range(2500):
+        if k == 1500:
+            rig.control(ControlCmd.DISABLE)
+            origin, t_run, active = origin + v_ref * (t_used - t_run), None, False
+        if k == 1800:
+            rig.control(ControlCmd.ENABLE)
+            active = True
+        rig.tick()
+        msg = rig.encoder_msg(plant.x, plant.v)
+        seen = codec.decode(msg)  # what the controller sees (the wire's resolution)
+        cmd = one_command(rig.deliver(msg))
+        if not active:
+            assert cmd.safe and cmd.force == 0.0
+            expected_ref = origin
+        else:
+            if t_run is None:
+                t_run = rig.t
+            t_used = rig.t
+            expected_ref = origin + v_ref * (rig.t - t_run)
+            s = s_of(seen.position - expected_ref, seen.velocity - v_ref)
+            assert not cmd.safe
+            assert cmd.force == (-U if s > 0 else (U if s < 0 else 0.0)), k
+        assert rig.core.reference.at(rig.t) == pytest.approx(expected_ref, abs=1e-12)
+        plant.step(cmd.force, 0.0, DT)
+    assert expected_ref == pytest.approx(v_ref * (1.499 + 0.699), abs=1e-9)  # two runs
+    assert abs(plant.x - expected_ref) < 1e-2
+    assert abs(plant.v - v_ref) < 0.05
 
 
 def test_setpoint_outside_limits_is_refused():
     cfg = make_cfg(limits=LimitsConfig(position_min=-2.0, position_max=2.0, velocity_max=5.0))
     rig = active_rig(cfg=cfg)
     rig.setpoint(3.0)
-    assert rig.core.sp_position == 0.0 and rig.core.setpoint_rejected == 1
+    assert rig.core.reference.position == 0.0 and rig.core.setpoint_rejected == 1
     rig.setpoint(1.0, 6.0)
-    assert rig.core.sp_position == 0.0 and rig.core.setpoint_rejected == 2
+    assert rig.core.reference.position == 0.0 and rig.core.setpoint_rejected == 2
     rig.setpoint(1.5)
-    assert rig.core.sp_position == pytest.approx(1.5)
+    assert rig.core.reference.position == pytest.approx(1.5)
     assert rig.core.state == State.ACTIVE
 
 
