@@ -217,6 +217,23 @@ def test_velocity_set_point_is_a_ramp():
     assert metrics(r)["time_optimal_s"] == pytest.approx(T_OPT)  # at rest relative to the ramp
 
 
+def test_velocity_set_point_from_rest_settles_onto_the_moving_reference():
+    """The issue's case, v_ref = 0.1 from (-1, 0): x1 -> 0 while x itself tracks p + v t (the
+    axis moves on; a constant x_ref = p would call that 'not settled'); batch = scalar."""
+    sc = scenario("none", "controller.setpoint.position=0.05", "controller.setpoint.velocity=0.1")
+    r = simulate(sc)
+    m = metrics(r)
+    assert m["settling_time_s"] is not None and m["final_abs_x1"] < 1e-3
+    assert m["time_optimal_s"] is None  # x2(0) = -v_ref: not at rest relative to the ramp
+    late = r.t > 1.5
+    np.testing.assert_allclose(r.x[late], 0.05 + 0.1 * r.t[late], atol=1e-3)
+    assert np.array_equal(r.x1, r.x - (0.05 + 0.1 * r.t))
+    assert np.array_equal(r.x2, r.v - 0.1)
+    b = simulate_batch(sc)
+    _compare(b, 0, r)
+    assert {k: batch_metrics(b)[0][k] for k in METRIC_KEYS} == m
+
+
 # ------------------------------------------------------------------------------- metrics
 def test_metrics_keys_types_and_json():
     m = metrics(simulate(scenario("friction")))

@@ -8,7 +8,8 @@ plant's period, since the controller is event-driven on the plant's ENCODER fram
 
 1. the encoder samples the true state ``(x, v)``;
 2. the controller shifts by the set point, ``x1 = x_m - x_ref(t)``, ``x2 = v_m - v_ref``
-   (``x_ref(t) = position + velocity*t``: a velocity set point is a ramp), and computes
+   (:class:`otsm_rt.reference.Reference`, ACTIVE from t = 0: ``x_ref(t) = position +
+   velocity*t``, a velocity set point is a ramp), and computes
    ``(u, s)``; the regime tracker is updated;
 3. the perturbation gives ``xi`` for the tick; the plant integrates ``u`` (clamped to the
    plant's bound) and ``xi``, both held over the tick.
@@ -39,6 +40,7 @@ from otsm_rt.laws import (
     RegimeTrackerBatch,
     make_law,
 )
+from otsm_rt.reference import Reference
 from plant_emulator.encoder import Encoder
 from plant_emulator.perturbations import build_perturbation
 from plant_emulator.plant import Plant, PlantBatch, clamp_force
@@ -137,7 +139,9 @@ def simulate(
     pert = build_perturbation(p.perturbations, p.seed)
     enc = Encoder.from_config(p.encoder, p.seed)
     tracker = RegimeTracker(regime_window)
-    x_ref0, v_ref = float(c.setpoint.position), float(c.setpoint.velocity)
+    ref = Reference(c.setpoint.position, c.setpoint.velocity)
+    ref.run(0.0)  # the simulated axis is ACTIVE from t = 0: x_ref(t) = p + v*t
+    x_ref_at, v_ref = ref.at, ref.velocity
 
     control = law.control
     update = tracker.update if regime else _no_regime
@@ -151,7 +155,7 @@ def simulate(
         x = plant.x
         v = plant.v
         xm, vm = measure(x, v, dt)
-        x_ref = x_ref0 + v_ref * t
+        x_ref = x_ref_at(t)
         u, s = control(xm - x_ref, vm - v_ref)
         r = update(s, u)
         xi = pstep(t, x, v, dt)
@@ -420,7 +424,9 @@ def simulate_batch(
     enc = Encoder.from_config(p.encoder, p.seed).batch(n)
     ideal_enc = enc.ideal
     tracker = RegimeTrackerBatch(n, regime_window)
-    x_ref0, v_ref = float(c.setpoint.position), float(c.setpoint.velocity)
+    ref = Reference(c.setpoint.position, c.setpoint.velocity)
+    ref.run(0.0)  # as in simulate()
+    x_ref_at, v_ref = ref.at, ref.velocity
 
     # regime history (one byte per trajectory and sample); the other metrics stream
     hist = np.empty((n_steps + 1, n), dtype=np.int8) if regime else None
@@ -463,7 +469,7 @@ def simulate_batch(
             xm, vm = x, v
         else:
             xm, vm = enc.measure(x, v, dt)
-        x_ref = x_ref0 + v_ref * t
+        x_ref = x_ref_at(t)
         x1m = xm if x_ref == 0.0 else np.subtract(xm, x_ref, out=x1m_buf)
         x2m = vm if v_ref == 0.0 else np.subtract(vm, v_ref, out=x2m_buf)
         # the law: u = -U sign(s), 0 on s = 0 (bang-bang: decelerates along the curve)
@@ -522,7 +528,7 @@ def simulate_batch(
     switches += sw16
     last_out = np.where(ever_out, n_steps - since_out, -1)
     max_u = np.where(any_u, u_ctrl, 0.0)
-    final_x1 = np.abs(x - (x_ref0 + v_ref * n_steps * dt))
+    final_x1 = np.abs(x - x_ref_at(n_steps * dt))
     arrays = None
     if rec is not None:
         arrays = {k: np.ascontiguousarray(a.T) for k, a in rec.items()}
@@ -537,7 +543,7 @@ def simulate_batch(
         alpha=alpha_arr,
         x0=x0_arr,
         v0=v0_arr,
-        x1_0=x0_arr - x_ref0,
+        x1_0=x0_arr - x_ref_at(0.0),
         x2_0=v0_arr - v_ref,
         last_outside=last_out.astype(np.int64),
         switches=switches.astype(np.int64),
