@@ -169,15 +169,15 @@ def synthetic_run(n: int = 1000, settle_at: int = 300, final: float = 1e-3, tail
     enc_t = t0 + np.arange(n + tail, dtype=np.int64) * 1_000_000
     pos = np.where(np.arange(n + tail) < settle_at, -1.0, final)
     pos[n:] = tail_x
-    spx = np.full(n + tail, np.nan)
-    spv = np.full(n + tail, np.nan)
+    xr = np.full(n + tail, FRICTION.controller.setpoint.position)
+    vr = np.full(n + tail, FRICTION.controller.setpoint.velocity)
     if sp is not None:
-        spx[sp[0]:] = sp[1]
-        spv[sp[0]:] = 0.0
+        xr[sp[0]:] = sp[1]
+        vr[sp[0]:] = 0.0
     cmd_t = enc_t[:n] + 200_000
     force = np.where(np.arange(n) < n // 2, U, -U)
     return {"enc_t": enc_t, "position": pos, "velocity": np.zeros(n + tail),
-            "sp_position": spx, "sp_velocity": spv, "cmd_t": cmd_t, "force": force}
+            "x_ref": xr, "v_ref": vr, "cmd_t": cmd_t, "force": force}
 
 
 def test_closed_loop_metrics_settling_time_and_final_error() -> None:
@@ -220,7 +220,7 @@ def test_closed_loop_metrics_measure_x1_from_the_recorded_setpoint() -> None:
 
 def test_closed_loop_metrics_of_an_empty_run() -> None:
     empty = {k: np.zeros(0, dtype=np.int64 if k.endswith("_t") else float)
-             for k in ("enc_t", "position", "velocity", "sp_position", "sp_velocity", "cmd_t",
+             for k in ("enc_t", "position", "velocity", "x_ref", "v_ref", "cmd_t",
                        "force")}
     m = bench_report.closed_loop_metrics(empty, FRICTION, tol=1e-2)
     assert m["settling_time_s"] is None and m["final_abs_x1"] is None

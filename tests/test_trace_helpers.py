@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import Any
 
 import can
 
@@ -96,3 +97,66 @@ def make_reference_fixtures(out_dir: Path) -> None:
     (out_dir / "reference_run_truncated.mcap").write_bytes(data[: (ends[1] + ends[2]) // 2])
     (out_dir / "not_mcap.mcap").write_text(
         "candump-style text, not MCAP\n(1699999999.123456) vcan0 123#DEADBEEF\n")
+
+
+def controller_run(scn: Any, seconds: float, events: Iterable[tuple[float, Any]] = (), *,
+                   latency_s: float = 0.0002, t0_ns: int = T0_NS
+                   ) -> tuple[list[tuple[int, can.Message]], list[float]]:
+    """The shipped :class:`ControllerCore` (auto-enable) closing the loop on the scenario's
+    plant, as the bus carries it: each period the Encoder frame at ``t_k``, handled by the
+    controller ``latency_s`` later (its clock: seconds since the first frame), its answer 10 us
+    after that; *events* are host frames ``(t_s, Setpoint | Control)`` sent at ``t_s``.
+
+    Returns the frames ``(t_ns, msg)`` in time order and, per Encoder frame, the controller's
+    own ``x_ref`` when it handled it (what it used, when ACTIVE).
+    """
+    from otsm_rt.controller import ControllerCore
+    from plant_emulator.plant import Plant
+
+    core = ControllerCore(scn.controller, auto_enable=True, now=0.0)
+    plant = Plant.from_config(scn.plant)
+    node = scn.controller.node_id
+    dt = scn.plant.period_s
+    enc_ctr = AliveCounter()
+    host_ctr = {codec.Setpoint: AliveCounter(), codec.Control: AliveCounter()}
+    pending = sorted(events, key=lambda e: e[0])
+    out: list[tuple[int, can.Message]] = []
+    x_ref: list[float] = []
+
+    def handle(msg: can.Message, t_s: float) -> list[can.Message]:
+        now = t_s + latency_s
+        sent = core.on_message(msg, now)
+        if now >= core.next_deadline():
+            sent += core.on_timer(now)
+        t_out = t0_ns + int(round((now + 10e-6) * NS))
+        out.extend((t_out, m) for m in sent)
+        return sent
+
+    for k in range(int(round(seconds / dt))):
+        t = k * dt
+        while pending and pending[0][0] <= t:
+            t_e, frame = pending.pop(0)
+            frame.counter = host_ctr[type(frame)].next()
+            host = codec.encode(frame, node)
+            out.append((t0_ns + int(round(t_e * NS)), host))
+            handle(host, t_e)
+        enc = codec.encode(codec.Encoder(plant.x, plant.v, 0, enc_ctr.next()), node)
+        out.append((t0_ns + int(round(t * NS)), enc))
+        answers = [codec.decode(m) for m in handle(enc, t)]
+        x_ref.append(core.reference.at(t + latency_s))
+        u = next((f.force for f in answers if isinstance(f, codec.ForceCommand)), 0.0)
+        plant.step(u, 0.0, dt)
+    out.sort(key=lambda p: p[0])
+    return out, x_ref
+
+
+def scenario_config(scn: Any) -> LoadedConfig:
+    """*scn* as the recorder stores a ``--config`` scenario file (for the trace's metadata)."""
+    import yaml
+
+    from otsm_rt.config import to_dict
+
+    resolved = {"name": scn.name, "description": scn.description,
+                "duration_s": scn.duration_s, "controller": to_dict(scn.controller),
+                "plant": to_dict(scn.plant)}
+    return LoadedConfig(f"{scn.name}.yaml", "scenario", yaml.safe_dump(resolved), resolved, scn)

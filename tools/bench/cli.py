@@ -412,10 +412,15 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
 
 def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[str, Any],
                  mode: str, machine: str) -> dict[str, Any]:
+    from otsm_rt.reference import Reference
     from otsm_tools.bench.report import trace_metrics
+    from otsm_tools.sim.engine import time_optimal
 
     mcap: Path = run["mcap"]
     errors = list(run["errors"])
+    sp, plant = scenario.controller.setpoint, scenario.plant
+    x1_0, x2_0 = Reference(sp.position, sp.velocity).error(plant.initial_position,
+                                                           plant.initial_velocity, 0.0)
     report: dict[str, Any] = {
         "scenario": scenario.name,
         "bus": mode,
@@ -423,11 +428,8 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
         "channel": args.channel if mode != "virtual" else "virtual",
         "duration_s": args.duration,
         "alpha": scenario.controller.law.alpha,
-        "time_optimal_s": (2.0 * math.sqrt(scenario.controller.mass
-                                           * abs(scenario.plant.initial_position
-                                                 - scenario.controller.setpoint.position)
-                                           / scenario.controller.force_bound)
-                           if scenario.plant.initial_velocity == 0 else None),
+        "time_optimal_s": time_optimal(scenario.controller.mass,
+                                       scenario.controller.force_bound, x1_0, x2_0),
     }
     ccfg, pcfg = run.get("configs") or (scenario.controller, scenario.plant)
     relaxed: dict[str, Any] = run.get("relaxed_timeouts") or {}

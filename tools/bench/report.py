@@ -16,7 +16,8 @@ import numpy as np
 
 
 def closed_loop_metrics(run: dict[str, Any], scenario: Any, tol: float) -> dict[str, Any]:
-    """Settling time, final |x1|, max |u|, switches and dominant regime of one recorded run.
+    """Settling time, final |x1|, max |u|, switches and dominant regime of one recorded run
+    (a :func:`otsm_tools.trace.plot.load_run` result: x1 from the reference it rebuilt).
 
     Only the closed-loop part counts: Encoder frames up to the last ForceCommand. The bench stops
     the controller first, so the plant's frames after the controller's final (safe) command show
@@ -25,6 +26,7 @@ def closed_loop_metrics(run: dict[str, Any], scenario: Any, tol: float) -> dict[
     """
     from otsm_rt import laws
     from otsm_tools.sim import engine as sim
+    from otsm_tools.trace import plot as trace_plot
 
     enc_t = np.asarray(run["enc_t"])
     force = np.asarray(run["force"])
@@ -39,13 +41,10 @@ def closed_loop_metrics(run: dict[str, Any], scenario: Any, tol: float) -> dict[
                 "encoder_frames": 0, "command_frames": int(cmd_t.size),
                 "open_loop_tail_frames": tail}
     ctrl = scenario.controller
-    sp_pos = np.asarray(run["sp_position"])[:n]
-    sp_vel = np.asarray(run["sp_velocity"])[:n]
-    sp_x = np.where(np.isnan(sp_pos), ctrl.setpoint.position, sp_pos)
-    sp_v = np.where(np.isnan(sp_vel), ctrl.setpoint.velocity, sp_vel)
     t = (enc_t - enc_t[0]) * 1e-9
-    x1 = np.asarray(run["position"])[:n] - sp_x
-    x2 = np.asarray(run["velocity"])[:n] - sp_v
+    x1, x2 = trace_plot.axis_errors(run)  # from the reference the controller followed
+    x1 = x1[:n]
+    x2 = x2[:n]
     # u in force at each encoder sample: the latest command sent at or after it (the answer).
     if cmd_t.size:
         idx = np.searchsorted(cmd_t, enc_t, side="left")
@@ -110,7 +109,8 @@ def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
     from otsm_tools.trace import report as trace_report
 
     rep = trace_report.report_dict(mcap, keep_series=plot_dir is not None, progress=False)
-    run = trace_plot.load_run(mcap, scenario.controller.node_id, progress=False)
+    run = trace_plot.load_run(mcap, scenario.controller.node_id, progress=False,
+                              config=scenario.controller)
     out = closed_loop_metrics(run, scenario, tol)
     if timeouts_s:
         out["bus_gaps"] = bus_gaps(run, timeouts_s)

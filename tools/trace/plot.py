@@ -14,6 +14,7 @@ import numpy as np
 from otsm_rt.codec import MsgType
 from otsm_tools.trace.frames import Gate, iter_raw, recorded_sections
 from otsm_tools.trace.mcap_io import TraceReader
+from otsm_tools.trace.reference import ReferenceFollower
 
 NS = 1_000_000_000
 
@@ -114,29 +115,43 @@ def _controller_cfg(metadata: dict[str, dict[str, str]], node: int) -> Any:
 
 
 def load_run(path: str | Path, node: int | None = None, progress: bool | None = None,
-             warn: Any = None) -> dict[str, Any]:
+             warn: Any = None, config: Any = None) -> dict[str, Any]:
     """Time series of one axis from a trace (also used by ``otsm-bench``).
 
-    Keys: ``node``, ``config`` (the recorded ControllerConfig or None), ``metadata``,
-    ``truncated``, ``enc_t``/``position``/``velocity``/``sp_position``/``sp_velocity`` (per
-    Encoder frame; set-point NaN until a Setpoint frame), ``cmd_t``/``force``,
-    ``dbg_t``/``xi``/``applied``. Times are receive times in ns since the epoch; frames a
-    receiver would drop (decode or sequence rejects) are left out.
+    Keys: ``node``, ``config`` (the ControllerConfig followed: *config*, else the one recorded
+    in the trace, else None for the defaults), ``metadata``, ``truncated``,
+    ``enc_t``/``position``/``velocity``/``x_ref``/``v_ref`` (per Encoder frame; the reference
+    as :class:`~otsm_tools.trace.reference.ReferenceFollower` rebuilds it from the frames, the
+    same values the recorder derives x1 from; :func:`axis_errors` gives x1, x2),
+    ``cmd_t``/``force``, ``dbg_t``/``xi``/``applied``. Times are receive times in ns since the
+    epoch; frames a receiver would drop (decode or sequence rejects) are left out.
     """
     reader = TraceReader(path, progress=progress, warn=warn)
     gate = Gate()
-    enc_t, pos, vel, spx, spv = [], [], [], [], []
-    cmd_t, force = [], []
-    dbg_t, xi, applied = [], [], []
-    sp = None
+    # The reference needs the config, whose metadata may come anywhere in the file: keep the
+    # frames that move it, in order, and follow them after the pass.
+    frames: list[tuple[int, int, Any, bool]] = []
     chosen = node
     for t_ns, msg in iter_raw(reader):
         frame, reason, _, _ = gate.judge(msg)
-        if frame is None or reason is not None:
+        if frame is None:
             continue
         n = msg.arbitration_id >> 5
-        if chosen is None and frame.msg_type == MsgType.ENCODER:
+        mt = frame.msg_type
+        if reason is not None and mt != MsgType.FORCE_COMMAND:
+            continue  # a receiver drops it; a command the gate drops still tells the state
+        if chosen is None and mt == MsgType.ENCODER:
             chosen = n
+        if mt in _RUN_TYPES:
+            frames.append((n, t_ns, frame, reason is None))
+    if chosen is None:
+        raise ValueError(f"{path}: no Encoder frames in the trace: nothing to plot")
+    cfg = config if config is not None else _controller_cfg(reader.metadata, chosen)
+    follow = ReferenceFollower.from_config(cfg if cfg is not None else _default_cfg(chosen))
+    enc_t, pos, vel, x_ref, v_ref = [], [], [], [], []
+    cmd_t, force = [], []
+    dbg_t, xi, applied = [], [], []
+    for n, t_ns, frame, accepted in frames:
         if n != chosen:
             continue
         mt = frame.msg_type
@@ -144,20 +159,20 @@ def load_run(path: str | Path, node: int | None = None, progress: bool | None = 
             enc_t.append(t_ns)
             pos.append(frame.position)
             vel.append(frame.velocity)
-            spx.append(np.nan if sp is None else sp[0])
-            spv.append(np.nan if sp is None else sp[1])
-        elif mt == MsgType.SETPOINT:
-            sp = (frame.position, frame.velocity)
+            x_ref.append(follow.at(t_ns))
+            v_ref.append(follow.reference.velocity)
+            follow.encoder(frame.counter, t_ns)
         elif mt == MsgType.FORCE_COMMAND:
-            cmd_t.append(t_ns)
-            force.append(frame.force)
-        elif mt == MsgType.EMULATOR_DEBUG:
+            follow.command(frame.answers, frame.safe, t_ns, paired=accepted)
+            if accepted:
+                cmd_t.append(t_ns)
+                force.append(frame.force)
+        elif mt == MsgType.SETPOINT:
+            follow.setpoint(frame.position, frame.velocity, t_ns)
+        else:
             dbg_t.append(t_ns)
             xi.append(frame.xi)
             applied.append(frame.applied_force)
-    if chosen is None:
-        raise ValueError(f"{path}: no Encoder frames in the trace: nothing to plot")
-    cfg = _controller_cfg(reader.metadata, chosen)
     return {
         "node": chosen,
         "config": cfg,
@@ -166,14 +181,31 @@ def load_run(path: str | Path, node: int | None = None, progress: bool | None = 
         "enc_t": np.asarray(enc_t, dtype=np.int64),
         "position": np.asarray(pos),
         "velocity": np.asarray(vel),
-        "sp_position": np.asarray(spx),
-        "sp_velocity": np.asarray(spv),
+        "x_ref": np.asarray(x_ref),
+        "v_ref": np.asarray(v_ref),
         "cmd_t": np.asarray(cmd_t, dtype=np.int64),
         "force": np.asarray(force),
         "dbg_t": np.asarray(dbg_t, dtype=np.int64),
         "xi": np.asarray(xi),
         "applied": np.asarray(applied),
     }
+
+
+_RUN_TYPES = frozenset((MsgType.ENCODER, MsgType.SETPOINT, MsgType.FORCE_COMMAND,
+                        MsgType.EMULATOR_DEBUG))
+
+
+def _default_cfg(node: int) -> Any:
+    from otsm_rt import config
+
+    return config.controller_config_from_dict({"axis": {"node_id": node}})
+
+
+def axis_errors(run: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """``(x1, x2)`` per Encoder frame of a :func:`load_run` result: the state minus the
+    reference the controller followed."""
+    return (np.asarray(run["position"]) - np.asarray(run["x_ref"]),
+            np.asarray(run["velocity"]) - np.asarray(run["v_ref"]))
 
 
 def paper_plots(
@@ -188,20 +220,17 @@ def paper_plots(
 ) -> list[Path]:
     """Phase portrait (x1, x2) with the switching curve and a zoom near the origin, and the
     time series x1, 0.1 x2, u, xi (the paper's Fig. 3-5 layout) from a recorded run."""
-    from otsm_rt import config, laws
+    from otsm_rt import laws
 
     run = load_run(path, node, progress=progress, warn=warn)
-    cfg = run["config"] or config.controller_config_from_dict({"axis": {"node_id": run["node"]}})
+    cfg = run["config"] or _default_cfg(run["node"])
     law_cfg = cfg.law
     if alpha is not None:
         import dataclasses
 
         law_cfg = dataclasses.replace(cfg.law, kind="otsm", alpha=alpha)
     law = laws.make_law(law_cfg, cfg.mass, cfg.force_bound)
-    sp_x = np.where(np.isnan(run["sp_position"]), cfg.setpoint.position, run["sp_position"])
-    sp_v = np.where(np.isnan(run["sp_velocity"]), cfg.setpoint.velocity, run["sp_velocity"])
-    x1 = run["position"] - sp_x
-    x2 = run["velocity"] - sp_v
+    x1, x2 = axis_errors(run)
     t0 = int(run["enc_t"][0])
     t = (run["enc_t"] - t0) / NS
 

@@ -53,6 +53,7 @@ from otsm_rt.codec import MsgType, Reject
 from otsm_tools.trace import schemas as ts
 from otsm_tools.trace.frames import Gate
 from otsm_tools.trace.mcap_io import DEFAULT_CHUNK_SIZE, TraceError, TraceWriter
+from otsm_tools.trace.reference import ReferenceFollower
 
 NS = 1_000_000_000
 RATE_LIMIT_NS = NS  # at most one /log line per key and second of receive time
@@ -72,6 +73,7 @@ class AxisModel:
     setpoint_velocity: float = 0.0
     period_s: float = 0.001
     source: str = "defaults"
+    limits: Any = None  # otsm_rt.config.LimitsConfig: set points the controller refuses
 
     @classmethod
     def from_controller_config(cls, cfg: Any, source: str) -> AxisModel:
@@ -84,6 +86,7 @@ class AxisModel:
             setpoint_velocity=cfg.setpoint.velocity,
             period_s=cfg.period_s,
             source=source,
+            limits=cfg.limits,
         )
 
     @classmethod
@@ -96,24 +99,21 @@ class AxisModel:
 
 
 class _AxisState:
-    """Per-axis live state of the recorder (encoder history for pairing, last status)."""
+    """Per-axis live state of the recorder (reference and pairing, s per counter, last status)."""
 
-    __slots__ = ("model", "enc_t", "enc_s", "answered", "last_enc_ns", "tracker", "sp_pos",
-                 "sp_vel", "cstate", "cfaults", "cregime", "estate", "eflags", "emissed",
-                 "safe", "cmd_fault", "counts")
+    __slots__ = ("model", "ref", "enc_s", "last_enc_ns", "tracker", "cstate", "cfaults",
+                 "cregime", "estate", "eflags", "emissed", "safe", "cmd_fault", "counts")
 
     def __init__(self, model: AxisModel) -> None:
         from otsm_rt import laws
 
         self.model = model
-        self.enc_t: list[int | None] = [None] * 16
+        self.ref = ReferenceFollower(model.setpoint_position, model.setpoint_velocity,
+                                     model.limits)
         self.enc_s: list[float] = [math.nan] * 16
-        self.answered = [True] * 16
         self.last_enc_ns: int | None = None
         window = max(2, int(round(0.1 / model.period_s)))
         self.tracker = laws.RegimeTracker(window)
-        self.sp_pos = model.setpoint_position
-        self.sp_vel = model.setpoint_velocity
         self.cstate: int | None = None
         self.cfaults = 0
         self.cregime: int | None = None
@@ -233,8 +233,7 @@ class FrameRecorder:
 
 def _derive_encoder(rec: FrameRecorder, axis: _AxisState, f: Any, d: dict[str, Any],
                     t_ns: int, accepted: bool) -> None:
-    x1 = f.position - axis.sp_pos
-    x2 = f.velocity - axis.sp_vel
+    x1, x2 = axis.ref.error(f.position, f.velocity, t_ns)
     s = axis.model.law.surface(x1, x2)
     d["x1"] = x1
     d["x2"] = x2
@@ -245,20 +244,16 @@ def _derive_encoder(rec: FrameRecorder, axis: _AxisState, f: Any, d: dict[str, A
     axis.last_enc_ns = t_ns
     if not accepted:
         return  # a receiver drops it (repeated/out-of-sequence counter): nothing answers it
-    c = f.counter
-    axis.enc_t[c] = t_ns
-    axis.enc_s[c] = s
-    axis.answered[c] = False
+    axis.ref.encoder(f.counter, t_ns)
+    axis.enc_s[f.counter] = s
 
 
 def _derive_command(rec: FrameRecorder, axis: _AxisState, f: Any, d: dict[str, Any],
                     t_ns: int, accepted: bool) -> None:
-    a = f.answers
-    t_enc = axis.enc_t[a]
-    if accepted and t_enc is not None and not axis.answered[a] and t_enc <= t_ns:
-        axis.answered[a] = True
+    t_enc = axis.ref.command(f.answers, f.safe, t_ns, paired=accepted)
+    if t_enc is not None:
         d["latency_us"] = (t_ns - t_enc) / 1000.0
-        s = axis.enc_s[a]
+        s = axis.enc_s[f.answers]
         d["s"] = s
         if not f.safe:
             axis.tracker.update(s, f.force)
@@ -281,13 +276,17 @@ def _derive_command(rec: FrameRecorder, axis: _AxisState, f: Any, d: dict[str, A
 
 def _derive_setpoint(rec: FrameRecorder, axis: _AxisState, f: Any, d: dict[str, Any],
                      t_ns: int, accepted: bool = True) -> None:
-    if f.position != axis.sp_pos or f.velocity != axis.sp_vel:
-        node = d["node"]
+    if not accepted:
+        return  # a receiver drops it (its sequence): the controller never saw it
+    node = d["node"]
+    if axis.ref.setpoint(f.position, f.velocity, t_ns):
         rec.log(t_ns, ts.LOG_INFO, f"axis{node}: set-point position {f.position:g} velocity "
                 f"{f.velocity:g}", name=f"axis{node}/host", file=f"/axis{node}/setpoint")
         axis.tracker.reset()
-    axis.sp_pos = f.position
-    axis.sp_vel = f.velocity
+    elif axis.ref.refused is not None:
+        rec.log(t_ns, ts.LOG_WARNING, f"axis{node}: set point refused by the controller's "
+                f"limits: {axis.ref.refused}", name=f"axis{node}/host",
+                file=f"/axis{node}/setpoint")
 
 
 def _derive_control(rec: FrameRecorder, axis: _AxisState, f: Any, d: dict[str, Any],
