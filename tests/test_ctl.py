@@ -349,7 +349,7 @@ def test_lifecycle_on_a_running_axis(axis, capsys):
     assert rc == 0, err
     assert "at 0.25 +- 0.001 after" in out
     assert abs(a.core.last_position - 0.25) < 1e-3 * 5  # the controller's own view agrees
-    assert a.core.sp_position == 0.25
+    assert a.core.reference.position == 0.25
 
     listener = can.Bus(interface="virtual", channel=a.channel, receive_own_messages=False,
                        can_filters=[{"can_id": codec.frame_id(NODE, MsgType.FORCE_COMMAND),
