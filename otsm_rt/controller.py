@@ -49,7 +49,7 @@ from otsm_rt.bus import (
 )
 from otsm_rt.codec import ControlCmd, Fault, MsgType, Reject, State, Target
 from otsm_rt.config import ConfigError, ControllerConfig, load_controller_config
-from otsm_rt.stats import Ring
+from otsm_rt.stats import Ring, count_ids, format_id_counts
 
 __all__ = [
     "ControllerCore",
@@ -165,6 +165,7 @@ class ControllerCore:
         self.error_frames = 0
         self.foreign_frames = 0
         self.send_failures = 0
+        self.sent_by_id: dict[int, int] = {}  # frames the socket took, by id (stats line)
         self.setpoint_rejected = 0
         self.latency_discarded = 0
         self.internal_errors = 0
@@ -246,6 +247,8 @@ class ControllerCore:
 
     def on_sent(self, msg: can.Message, t_wall: float) -> None:
         """The loop handed *msg* to the socket at wall time *t_wall* (receive-timestamp domain)."""
+        aid = msg.arbitration_id
+        self.sent_by_id[aid] = self.sent_by_id.get(aid, 0) + 1
         if self.consecutive_send_failures or self.bus_failing:
             self.consecutive_send_failures = 0
             if self.bus_failing:
@@ -743,6 +746,8 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
         notifier.stopping(f"stopping: {core.stop_reason}")
     final = core.shutdown()
     confirmed = send_final(bus, final)  # tried even on a failing bus; never raises
+    if confirmed:
+        count_ids(core.sent_by_id, final)
     olog.event(log, "stopped", reason=core.stop_reason, safe_command_confirmed=confirmed,
                faults=fault_names(core.faults))
     try:
@@ -872,6 +877,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                            st["rejected_by_reason"].items()) or "none",
                lost_frames=st["lost_frames"], error_frames=st["error_frames"],
                send_failures=st["send_failures"], faults=st["faults"],
+               frames_sent=format_id_counts(core.sent_by_id),
                latency_p50_us=_r(lat["p50"]), latency_p99_us=_r(lat["p99"]),
                latency_p999_us=_r(lat["p999"]), latency_max_us=_r(lat["max_all"]),
                cpu_percent=round(100.0 * cpu_s / wall_s, 2) if wall_s > 0 else None,

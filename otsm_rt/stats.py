@@ -12,7 +12,7 @@ import math
 from array import array
 from collections.abc import Iterable, Sequence
 
-__all__ = ["Ring", "percentile_sorted"]
+__all__ = ["Ring", "count_ids", "format_id_counts", "parse_id_counts", "percentile_sorted"]
 
 SUMMARY_QUANTILES: tuple[tuple[str, float], ...] = (
     ("p50", 50.0),
@@ -168,3 +168,33 @@ class Ring:
 
     def __repr__(self) -> str:
         return f"Ring(capacity={self._cap}, count={self._n}, total={self._total})"
+
+
+# --------------------------------------------------------------------------- frames by id
+
+
+def count_ids(counts: dict[int, int], msgs: Iterable[object]) -> None:
+    """Add one per message to ``counts[arbitration_id]`` (frames a node put on the bus)."""
+    for m in msgs:
+        aid = m.arbitration_id  # type: ignore[attr-defined]
+        counts[aid] = counts.get(aid, 0) + 1
+
+
+def format_id_counts(counts: dict[int, int]) -> str:
+    """``{0x001: 5000, 0x006: 5}`` -> ``0x001:5000,0x006:5`` (``none`` when empty): the
+    ``frames_sent``/``frames_out`` field of the stats lines, which a bench compares with what a
+    recorder saw of each id."""
+    return ",".join(f"0x{k:03X}:{v}" for k, v in sorted(counts.items())) or "none"
+
+
+def parse_id_counts(text: str | None) -> dict[int, int]:
+    """The inverse of :func:`format_id_counts`; ValueError on a malformed field."""
+    if text is None or text in ("", "none"):
+        return {}
+    out: dict[int, int] = {}
+    for item in text.split(","):
+        k, sep, v = item.partition(":")
+        if not sep:
+            raise ValueError(f"not an id:count pair: {item!r}")
+        out[int(k, 16)] = int(v)
+    return out

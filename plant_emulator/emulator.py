@@ -67,7 +67,7 @@ from otsm_rt.codec import (
 )
 from otsm_rt.config import PlantConfig
 from otsm_rt.log import format_fields
-from otsm_rt.stats import Ring
+from otsm_rt.stats import Ring, count_ids, format_id_counts
 from otsm_rt.validate import RxValidator
 from plant_emulator.encoder import Encoder as EncoderModel
 from plant_emulator.faults import CORRUPT, DROP, PASS, REPEAT, SILENT, FaultInjector, FaultPlan
@@ -172,6 +172,7 @@ class EmulatorCore:
         self.rx_error_frames = 0
         self.rx_errors = 0  # receive calls that failed (set by the loop)
         self.tx_frames = 0  # frames handed out by tick() (the loop counts send failures)
+        self.out_by_id: dict[int, int] = {}  # frames handed out by tick() and stop(), by id
         self.tx_errors = 0  # set by the loop
         self.saturated_ticks = 0  # ticks with a held command beyond +-force_bound (clamped)
         self.encoder_clipped = 0  # Encoder frames clipped to the frame's range
@@ -323,6 +324,7 @@ class EmulatorCore:
                 out.extend(self._status_frames())
         inj.flood(index, silent, out)
         self.tx_frames += len(out)
+        count_ids(self.out_by_id, out)
         return out
 
     def _encoder_frame(self, pos: float, vel: float, flags: int, counter: int
@@ -365,6 +367,7 @@ class EmulatorCore:
             out.append(codec.encode(
                 EmulatorFaults(int(kind), self.injected[kind], self._ctr_faults.next()),
                 self.node_id))
+        count_ids(self.out_by_id, out)
         return out
 
     # ------------------------------------------------------------------------------------------
@@ -414,6 +417,7 @@ class EmulatorCore:
             encoder_not_finite=self.encoder_not_finite,
             tx_frames=self.tx_frames,
             tx_errors=self.tx_errors,
+            frames_out=format_id_counts(self.out_by_id),
             rx_other=self.rx_other,
             rx_error_frames=self.rx_error_frames,
             rx_errors=self.rx_errors,

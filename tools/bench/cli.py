@@ -19,8 +19,9 @@ Where the bus comes from (``--bus``):
   are always the configured ones. The report lists every relaxed key under ``relaxed_timeouts``
   and counts, in ``bus_gaps``, the gaps the strict watchdogs would have tripped on.
 
-Exit status: 0 clean run that settled; 1 the run failed (a child died, a latched controller
-fault, no trace, not settled: the report says which); 2 bad command line, scenario or child
+Exit status: 0 clean run that settled (entered the band and stayed in it) with a complete
+trace; 1 the run failed (a child died, a latched controller fault, no trace, an incomplete
+trace, not settled or left the band again: the report says which); 2 bad command line, scenario or child
 argument (refused before anything starts); 130/143 interrupted by SIGINT/SIGTERM (the children
 are stopped in order first); 124 when the UML guest timed out.
 """
@@ -211,6 +212,7 @@ def run_in_uml(args: argparse.Namespace, argv: list[str], why: str) -> int:
     inner = [sys.executable, "-m", "otsm_tools.bench", *argv, "--bus", "socketcan",
              "--out", str(out)]
     env = dict(os.environ)
+    # The guest is recognised from its kernel anyway (machine_label); the label says so too.
     env["OTSM_BENCH_MACHINE"] = "UML guest"
     if sys.stderr.isatty() and not args.json:
         env["OTSM_BENCH_PROGRESS"] = "1"  # the guest's stderr is a pipe; the user's is a terminal
@@ -252,6 +254,20 @@ def make_run_dir(args: argparse.Namespace) -> Path | None:
     return out
 
 
+def machine_label(mode: str) -> str:
+    """``UML guest`` whenever this runs inside one (whoever booted it: the kernel says so),
+    else ``host`` for --bus virtual and ``native`` for SocketCAN. OTSM_BENCH_MACHINE overrides
+    (a label for figures measured on a named machine)."""
+    from otsm_tools.testbed.machine import UML_GUEST, in_uml_guest
+
+    forced = os.environ.get("OTSM_BENCH_MACHINE")
+    if forced:
+        return forced
+    if in_uml_guest():
+        return UML_GUEST
+    return "host" if mode == "virtual" else "native"
+
+
 def default_out() -> Path:
     return Path("out") / time.strftime("bench-%Y%m%d-%H%M%S")
 
@@ -279,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     if mode == "uml":
         return run_in_uml(args, argv, why)
-    machine = os.environ.get("OTSM_BENCH_MACHINE") or ("host" if mode == "virtual" else "native")
+    machine = machine_label(mode)
     out = make_run_dir(args)
     if out is None:
         return EXIT_USAGE
@@ -294,7 +310,9 @@ def main(argv: list[str] | None = None) -> int:
 
             run = run_virtual(args, scenario, out)
         else:
-            guest = machine == "UML guest"
+            from otsm_tools.testbed.machine import UML_GUEST
+
+            guest = machine == UML_GUEST
             run = run_processes(args, scenario, out, relax=WHY_GUEST if guest else None)
     except KeyboardInterrupt as exc:  # the children were stopped in order on the way out
         _say(f"\notsm-bench: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}"
@@ -356,10 +374,12 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
     mcap = out / "run.mcap"
     py = sys.executable
     rt = ["--no-rt"] if args.no_rt else []
+    # The recorder runs at SCHED_FIFO just below the loops (its default from these configs),
+    # or at the normal policy with --no-rt like them.
     recorder = Child("recorder", [py, "-m", "otsm_tools.trace", "record", "--interface",
                                   "socketcan", "--channel", args.channel, "--out", str(mcap),
                                   "--config", str(cpath), "--config", str(ppath),
-                                  "--meta", f"scenario={scenario.name}"], out)
+                                  "--meta", f"scenario={scenario.name}", *rt], out)
     controller = Child("controller", [py, "-m", "otsm_rt.controller", "--config", str(cpath),
                                       "--interface", "socketcan", "--channel", args.channel,
                                       "--auto-enable", *rt, *args.controller_arg, *extra_c],
@@ -373,13 +393,15 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
                               "configs": configs, "relaxed_timeouts": relaxed}
     died: set[str] = set()
     try:
-        # Recorder and controller first, so the trace and the loop see the plant's first frame.
-        for c in (recorder, controller):
+        # The recorder first and alone: everything the controller and the plant send is then
+        # sent while it records (the trace cross-check relies on it); the controller next, so
+        # the loop sees the plant's first frame.
+        bad = None
+        for c in (recorder, controller, plant):
             c.start()
-        bad = wait_ready([recorder, controller], args.ready_timeout)
-        if bad is None:
-            plant.start()
-            bad = wait_ready([plant], args.ready_timeout)
+            bad = wait_ready([c], args.ready_timeout)
+            if bad is not None:
+                break
         if bad is not None:
             result["errors"].append(
                 f"{bad.name} did not become ready (exit {bad.proc.poll() if bad.proc else None}):"
@@ -412,7 +434,7 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
 
 def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[str, Any],
                  mode: str, machine: str) -> dict[str, Any]:
-    from otsm_tools.bench.report import trace_metrics
+    from otsm_tools.bench.report import sim_band, trace_cross_check, trace_metrics
 
     mcap: Path = run["mcap"]
     errors = list(run["errors"])
@@ -450,9 +472,12 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
             errors.append(f"reading {mcap}: {exc}")
     else:
         errors.append(f"no trace written at {mcap}")
+    frames_by_id = metrics.pop("trace_frames_by_id", None)
     report.update(metrics)
+    sender_stats: dict[str, dict[str, str]] = {}
     for c in run.get("children", []):
         stats = last_event(c.log_path, "stats")
+        sender_stats[c.name] = stats
         if c.name == "plant" and stats:
             report["period_lateness_us"] = {
                 k: _num(stats.get(f"lateness_{k}_us")) for k in ("p50", "p99", "p999", "max")}
@@ -474,11 +499,34 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
                       + ("; the configured watchdog timeouts were kept on --bus virtual, where "
                          "three 1 kHz loops share one GIL (see bus_gaps)"
                          if mode == "virtual" and not relaxed else ""))
+    if frames_by_id is not None:
+        report.update(trace_cross_check(frames_by_id, sender_stats,
+                                        report.get("trace_recorder")))
+        if not report["trace_complete"]:
+            errors.append(
+                f"trace incomplete ({report['trace_missing_frames']} frames missing): "
+                + "; ".join(report["trace_check"]["reasons"])
+                + f" -- every figure above describes part of the run only; see {mcap}")
+    else:
+        report.setdefault("trace_complete", False)
+        report.setdefault("trace_missing_frames", None)
+    if report.get("residual_band") is not None:
+        try:
+            sim = sim_band(scenario, args.duration, args.tol)
+        except ValueError as exc:  # a law the simulator refuses: say so, do not fail the run
+            sim = {"residual_band": None, "error": str(exc)}
+        report["sim_residual_band"] = sim.get("residual_band")
+        report["sim_residual_band_p99"] = sim.get("residual_band_p99")
+        report["residual_band_ratio"] = (report["residual_band"] / sim["residual_band"]
+                                         if sim.get("residual_band") else None)
     report["mcap"] = str(mcap)
     report["plots"] = str(out / "plots") if "plot_files" in report else None
     report["logs"] = {c.name: str(c.log_path) for c in run.get("children", [])}
     report["errors"] = errors
-    report["settled"] = report.get("settling_time_s") is not None
+    # Settled: the axis entered the band and stayed in it to the end (a run that leaves it,
+    # however late, is not; left_band_at says when).
+    report["settled"] = (report.get("settling_time_s") is not None
+                         and report.get("left_band_at") is None)
     report["ok"] = not errors and report["settled"]
     return report
 
@@ -501,14 +549,32 @@ def _fmt_dist(d: dict[str, Any] | None) -> str:
 def format_report(r: dict[str, Any]) -> str:
     st = r.get("settling_time_s")
     to = r.get("time_optimal_s")
+    left = r.get("left_band_at")
+    entered = r.get("entered_band_at")
     lines = [
         f"otsm-bench  scenario={r['scenario']}  bus={r['bus']} ({r['machine']})  "
         f"channel={r['channel']}  duration={r['duration_s']} s  alpha={r['alpha']}",
-        f"  settling time     {st:.3f} s" if isinstance(st, float) else "  settling time     never",
+        f"  settling time     {st:.3f} s" if isinstance(st, float) and left is None
+        else "  settling time     never",
     ]
-    if isinstance(st, float) and to:
+    if isinstance(st, float) and to and left is None:
         lines[-1] += f"   ({st / to:.2f}x the time-optimal {to:.3f} s)"
+    if isinstance(left, float):
+        lines[-1] += (f"   (entered the band at {entered:.3f} s, LEFT it at {left:.3f} s)"
+                      if isinstance(entered, float) else f"   (left the band at {left:.3f} s)")
     fx = r.get("final_abs_x1")
+    band = r.get("residual_band")
+    if isinstance(band, float):
+        sim = r.get("sim_residual_band")
+        ratio = r.get("residual_band_ratio")
+        lines.append(f"  residual band     max {band:.3g}  p99 {r.get('residual_band_p99'):.3g}"
+                     + (f"   (offline {sim:.3g}: {ratio:.1f}x)"
+                        if isinstance(sim, float) and isinstance(ratio, float) else ""))
+    sl = r.get("stalls")
+    if sl:
+        lines.append(f"  stalls            {sl['count']} encoder gaps > {sl['threshold_ms']:g} ms"
+                     + (f" (max {sl['max_ms']:.1f} ms, total {sl['total_ms']:.1f} ms)"
+                        if sl["count"] else ""))
     lines += [
         f"  final |x1|        {fx:.3g}" if isinstance(fx, float) else "  final |x1|        n/a",
         f"  regime            {r.get('regime', 'n/a')}",
@@ -517,7 +583,10 @@ def format_report(r: dict[str, Any]) -> str:
         f"  period lateness   {_fmt_dist(r.get('period_lateness_us'))}  (us)",
         f"  missed periods    {r.get('missed_periods')}",
         f"  rejected frames   {r.get('rejected_frames')}",
-        f"  trace             {r['mcap']}",
+        f"  trace             {r['mcap']}"
+        + ("" if "trace_complete" not in r else "  (complete: every frame the plant and the "
+           "controller sent)" if r["trace_complete"] else
+           f"  (INCOMPLETE: {r.get('trace_missing_frames')} frames missing)"),
     ]
     if r.get("plots"):
         lines.append(f"  plots             {r['plots']}")
@@ -534,7 +603,14 @@ def format_report(r: dict[str, Any]) -> str:
         lines.append(f"  ERROR: {e}")
     if r.get("controller_faults") not in (None, "none", "0", ""):
         lines.append(f"  controller faults {r['controller_faults']}")
-    verdict = "ok" if r["ok"] else ("FAILED: did not settle" if not r.get("errors") else "FAILED")
+    if r["ok"]:
+        verdict = "ok"
+    elif r.get("errors"):
+        verdict = "FAILED"
+    elif isinstance(r.get("left_band_at"), float):
+        verdict = f"FAILED: left the band at {r['left_band_at']:.3f} s (not settled)"
+    else:
+        verdict = "FAILED: did not settle"
     lines.append("  result            " + verdict)
     return "\n".join(lines)
 

@@ -9,6 +9,7 @@ same :class:`otsm_rt.laws.RegimeTracker` the daemon uses, latency/jitter/rejecti
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,8 @@ def closed_loop_metrics(run: dict[str, Any], scenario: Any, tol: float) -> dict[
     tail = enc_t.size - n
     enc_t = enc_t[:n]
     if enc_t.size == 0:
-        return {"settling_time_s": None, "final_abs_x1": None, "regime": "unknown",
+        return {"settling_time_s": None, **band_figures(np.zeros(0), np.zeros(0), 1.0),
+                "stalls": stalls(enc_t, 1.0), "final_abs_x1": None, "regime": "unknown",
                 "max_abs_u": float(np.max(np.abs(force))) if force.size else None,
                 "switches": sim.count_switches(force) if force.size else 0,
                 "encoder_frames": 0, "command_frames": int(cmd_t.size),
@@ -60,8 +62,11 @@ def closed_loop_metrics(run: dict[str, Any], scenario: Any, tol: float) -> dict[
                          dtype=np.int64, count=s.size)
     settle = sim.settling_time(t, x1, tol)
     settle_index = None if settle is None else int(np.searchsorted(t, settle))
+    period = float(getattr(scenario.plant, "period_s", ctrl.period_s))
     return {
         "settling_time_s": settle,
+        **band_figures(t, x1, tol, approach_time(scenario, tol)),
+        "stalls": stalls(enc_t, period),
         "final_abs_x1": float(abs(x1[-1])),
         "regime": sim.dominant_regime(regime, settle_index),
         "max_abs_u": float(np.max(np.abs(force))) if force.size else None,
@@ -70,6 +75,74 @@ def closed_loop_metrics(run: dict[str, Any], scenario: Any, tol: float) -> dict[
         "command_frames": int(cmd_t.size),
         "open_loop_tail_frames": tail,
     }
+
+
+def approach_time(scenario: Any, tol: float) -> float:
+    """How long the law needs from the band edge |x1| = tol to the origin: on OTSM's curve
+    ``x1 = -alpha*m/U * x2|x2|`` it is ``2*sqrt(alpha*m*tol/U)``; for alpha < 1 (and other
+    laws) the time-optimal ``2*sqrt(m*tol/U)`` bounds it. The residual band is measured after
+    it, so it shows the band the loop holds, not the last of its approach."""
+    c = scenario.controller
+    alpha = getattr(c.law, "alpha", None)
+    k = max(1.0, float(alpha)) if isinstance(alpha, int | float) else 1.0
+    return 2.0 * math.sqrt(k * c.mass * tol / c.force_bound)
+
+
+def band_figures(t: np.ndarray, x1: np.ndarray, tol: float, approach_s: float = 0.0
+                 ) -> dict[str, Any]:
+    """When |x1| first entered the ``tol`` band, when it first left it again (None: it stayed
+    to the end -- the only case the bench calls settled), and the band it really held from
+    that entry plus ``approach_s`` (:func:`approach_time`) to the end: ``residual_band`` =
+    max |x1| and ``residual_band_p99`` (a single sample's final |x1| says little about a
+    chattering loop). The simulator's figure goes through the same function, so the two
+    compare like for like."""
+    a = np.abs(np.asarray(x1, dtype=float))
+    t = np.asarray(t, dtype=float)
+    inside = a < tol  # NaN counts as outside
+    hit = np.flatnonzero(inside)
+    none = {"entered_band_at": None, "left_band_at": None, "residual_band": None,
+            "residual_band_p99": None, "residual_band_from_s": None}
+    if hit.size == 0:
+        return none
+    first = int(hit[0])
+    out_after = np.flatnonzero(~inside[first:])
+    left = None if out_after.size == 0 else float(t[first + int(out_after[0])])
+    start = float(t[first]) + approach_s
+    tail = a[np.searchsorted(t, start):]
+    finite = tail[np.isfinite(tail)]
+    return {
+        "entered_band_at": float(t[first]),
+        "left_band_at": left,
+        "residual_band": float(finite.max()) if finite.size else None,
+        "residual_band_p99": float(np.percentile(finite, 99.0)) if finite.size else None,
+        "residual_band_from_s": round(start, 6) if tail.size else None,
+    }
+
+
+#: An encoder gap longer than this many nominal periods is a stall (the loop ran blind).
+STALL_PERIODS = 2.0
+
+
+def stalls(enc_t: np.ndarray, period_s: float) -> dict[str, Any]:
+    """Encoder gaps longer than STALL_PERIODS periods: how many, the longest, their total time
+    (ms). Why: each one holds the last command for several periods, which widens the band the
+    loop can hold well beyond the offline figure."""
+    t = np.asarray(enc_t, dtype=np.int64)
+    gap_s = np.diff(t) * 1e-9 if t.size > 1 else np.zeros(0)
+    big = gap_s[gap_s > STALL_PERIODS * period_s]
+    return {"count": int(big.size),
+            "max_ms": round(float(big.max()) * 1e3, 3) if big.size else 0.0,
+            "total_ms": round(float(big.sum()) * 1e3, 3) if big.size else 0.0,
+            "threshold_ms": round(STALL_PERIODS * period_s * 1e3, 6)}
+
+
+def sim_band(scenario: Any, duration_s: float, tol: float) -> dict[str, Any]:
+    """:func:`band_figures` of the offline simulator (``otsm-sim``'s engine) on the same
+    scenario and duration, from what its controller measured (as the Encoder frames carry)."""
+    from otsm_tools.sim import engine as sim
+
+    res = sim.simulate(scenario, duration_s, regime=False)
+    return band_figures(res.t, res.x1_meas, tol, approach_time(scenario, tol))
 
 
 def closed_loop_frames(run: dict[str, Any]) -> int:
@@ -114,10 +187,14 @@ def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
     out = closed_loop_metrics(run, scenario, tol)
     if timeouts_s:
         out["bus_gaps"] = bus_gaps(run, timeouts_s)
-    lat = rep.get("reaction_latency_us") or {}
+    # this axis's own figures: another node's stray frames must not set them
+    axis = (rep.get("axes") or {}).get(str(run["node"])) or rep
+    lat = axis.get("reaction_latency_us") or {}
     out["reaction_latency_us"] = {k: lat.get(k) for k in ("p50", "p99", "p999", "max", "count")}
-    per = rep.get("encoder_period_us") or {}
+    per = axis.get("encoder_period_us") or {}
     out["encoder_period_us"] = {k: per.get(k) for k in ("p50", "p99", "p999", "max", "count")}
+    out["trace_recorder"] = rep.get("recorder")
+    out["trace_frames_by_id"] = (rep.get("frames") or {}).get("by_id", {})
     out["rejected_frames"] = rep.get("rejected_frames", {})
     out["trace_missed_periods"] = rep.get("missed_periods")
     out["trace_truncated"] = bool(run.get("truncated"))
@@ -128,3 +205,80 @@ def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
         paths += trace_plot.report_plots(rep, plot_dir)
         out["plot_files"] = [str(p) for p in paths]
     return out
+
+
+# ------------------------------------------------------------------------ trace cross-check
+
+#: The stats-line field each sender reports its frames in, and the field of its send failures
+#: (frames it handed to the socket that may never have reached the bus).
+SENDERS = {"plant": ("frames_out", "tx_errors"), "controller": ("frames_sent", None)}
+TRACE_WINDOW = ("recorder READY -> recorder stop (after its drain): the bench starts the "
+                "recorder first and stops it last, so every frame the plant and the controller "
+                "sent lies inside it")
+
+
+def trace_cross_check(recorded_by_id: dict[str, int], stats: dict[str, dict[str, str]],
+                      recorder: dict[str, Any] | None) -> dict[str, Any]:
+    """Compare, per arbitration id, the frames each sender says it sent (its final stats line)
+    with the frames the trace holds. Returns ``trace_complete``, ``trace_missing_frames`` and
+    ``trace_check`` (per id, the window, the reasons).
+
+    Why: a trace that lost frames still yields a settling time, a final |x1| and a verdict --
+    of part of the run. The recorder counts what it knows it lost; this also catches what it
+    could not know (a recorder stalled past the end, a file cut short).
+    """
+    from otsm_rt.codec import MsgType
+    from otsm_rt.stats import parse_id_counts
+
+    reasons: list[str] = []
+    notes: list[str] = []
+    by_id: dict[str, Any] = {}
+    missing_total = 0
+    for name, (field, errors_field) in SENDERS.items():
+        st = stats.get(name)
+        if not st or field not in st:
+            reasons.append(f"the {name} printed no {field} in its stats line: cannot check "
+                           "the trace against it")
+            continue
+        try:
+            sent = parse_id_counts(st[field])
+        except ValueError as exc:
+            reasons.append(f"the {name}'s {field} is malformed ({exc})")
+            continue
+        missing = 0
+        gone_why: list[str] = []
+        for aid, n in sent.items():
+            key = f"0x{aid:03X}"
+            have = int(recorded_by_id.get(key, 0))
+            try:
+                kind = MsgType(aid & 0x1F).name if aid <= 0x7FF else "other"
+            except ValueError:
+                kind = "other"
+            gone = max(0, n - have)
+            missing += gone
+            by_id[key] = {"sender": name, "type": kind, "sent": n, "recorded": have,
+                          "missing": gone}
+            if gone:
+                gone_why.append(f"{gone} of {n} {kind} frames ({key}) the {name} sent are "
+                                "not in the trace")
+        failed = int(st.get(errors_field, 0) or 0) if errors_field else 0
+        if failed and missing:
+            # a failed send never reached the bus: not the recorder's loss
+            notes.append(f"{failed} of the {name}'s sends failed: up to that many frames "
+                         "never reached the bus")
+            missing = max(0, missing - failed)
+        if missing:
+            reasons.extend(gone_why)
+        missing_total += missing
+    rec = recorder or {}
+    lost = rec.get("lost")
+    if rec and not rec.get("complete"):
+        reasons.append(f"recorder: {rec.get('state')}")
+    if not rec:
+        reasons.append("no recorder verdict in the trace")
+    complete = (not reasons) and missing_total == 0
+    if isinstance(lost, int):
+        missing_total = max(missing_total, lost)
+    return {"trace_complete": complete, "trace_missing_frames": missing_total,
+            "trace_check": {"window": TRACE_WINDOW, "by_id": by_id, "reasons": reasons,
+                            "notes": notes}}

@@ -144,6 +144,7 @@ def run_virtual(args: argparse.Namespace, scenario: Any, out: Path) -> dict[str,
     from otsm_rt import controller as ctl
     from otsm_rt.clock import MonotonicClock, PeriodicScheduler
     from otsm_rt.log import format_fields
+    from otsm_rt.stats import format_id_counts
     from otsm_tools.bench.cli import child_configs, write_configs
     from otsm_tools.trace.record import BusSource, Recorder, load_config_file
     from plant_emulator import emulator as emu
@@ -234,6 +235,7 @@ def run_virtual(args: argparse.Namespace, scenario: Any, out: Path) -> dict[str,
             rejected_by_reason=",".join(f"{k}:{v}" for k, v in
                                         st["rejected_by_reason"].items()) or "none",
             lost_frames=st["lost_frames"], faults=st["faults"], state=st["state"],
+            frames_sent=format_id_counts(core.sent_by_id),
             latency_p50_us=lat["p50"], latency_p99_us=lat["p99"],
             latency_p999_us=lat["p999"], latency_max_us=lat["max_all"]) + "\n")
     with logs["plant"].open("a") as fh:

@@ -9,7 +9,10 @@ Subcommands (``otsm-trace <cmd> --help`` for the options):
   nodes' own counters; ``--json``, ``--plot DIR`` -- see :mod:`otsm_tools.trace.report`;
 * ``plot``    the paper's phase portrait and time series from a run;
 * ``replay``  recorded frames back onto a bus with their original relative timing;
-* ``info``    channels, counts, duration, metadata; ``export`` csv or candump log.
+* ``info``    channels, counts, duration, metadata, whether the recording is complete;
+  ``export`` csv or candump log;
+* ``recover`` a file its recorder did not finish (SIGKILL, power loss) -> a complete, indexed
+  MCAP with every message up to the last complete chunk.
 
 Exit status: 0 success, 1 runtime failure, 2 bad input (missing/not-MCAP file, bad option,
 bad config, bus that cannot be opened).
@@ -68,6 +71,12 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         _err(f"--duration must be > 0 seconds, got {args.duration}")
         return 2
+    if not args.rcvbuf_mib > 0:
+        _err(f"--rcvbuf-mib must be > 0, got {args.rcvbuf_mib}")
+        return 2
+    if args.priority is not None and not 1 <= args.priority <= 99:
+        _err(f"--priority must be a SCHED_FIFO priority 1..99, got {args.priority}")
+        return 2
     bus = None
     if args.self_test_rate is not None:
         try:
@@ -80,24 +89,34 @@ def cmd_record(args: argparse.Namespace) -> int:
         from otsm_rt.bus import BusOpenError
 
         try:
-            bus, source = tr.open_source(args.interface, args.channel, args.timestamps)
+            bus, source = tr.open_source(args.interface, args.channel, args.timestamps,
+                                         rcvbuf=int(args.rcvbuf_mib * (1 << 20)))
         except BusOpenError as exc:
             _err(str(exc))
             return 2
         interface = args.interface or type(bus).__name__
         channel = args.channel or getattr(bus, "channel_info", "")
     try:
+        # Before the receive thread exists, so both threads run at the recorder's priority.
+        # The synthetic self-test source keeps the normal policy unless --priority asks.
+        keep = args.no_rt or (args.self_test_rate is not None and args.priority is None)
+        realtime = tr.setup_priority(None if keep else (
+            args.priority if args.priority is not None else tr.default_priority(configs)))
         try:
             rec = tr.Recorder(args.out, source=source, interface=interface, channel=channel,
                               duration_s=args.duration, configs=configs, meta=meta,
                               chunk_size=args.chunk_kib * 1024, compression=args.compression,
-                              queue_max=args.queue, poll_s=args.poll_ms / 1000.0)
+                              queue_max=args.queue, poll_s=args.poll_ms / 1000.0,
+                              drain_s=args.drain_s, realtime=realtime)
         except (TraceError, ValueError) as exc:
             _err(str(exc))
             return 2
         notify = tr.notifier()
         print(f"{PROG} record: {interface} {channel} -> {args.out}"
               + (f" for {args.duration:g} s" if args.duration else " until SIGINT/SIGTERM"),
+              file=sys.stderr, flush=True)
+        print(f"{PROG} record: scheduling {realtime['sched']}/{realtime['priority']} "
+              f"(asked for {realtime['requested']})" + _rcvbuf_text(source),
               file=sys.stderr, flush=True)
         if notify is not None:
             notify.ready(f"recording {channel} -> {args.out}")
@@ -110,14 +129,27 @@ def cmd_record(args: argparse.Namespace) -> int:
     print(result.summary(), file=sys.stderr, flush=True)
     if result.error:
         _err(result.error)
-    if result.drops:
-        print(f"{PROG} record: WARNING: {result.drops} frames dropped -- the trace is "
-              "incomplete", file=sys.stderr)
+    if not result.complete:
+        print(f"{PROG} record: WARNING: the trace is incomplete: {result.incomplete_why}",
+              file=sys.stderr)
     if args.json:
         import dataclasses
 
-        print(json.dumps(dataclasses.asdict(result) | {"drops": result.drops}))
+        print(json.dumps(dataclasses.asdict(result) | {
+            "drops": result.drops, "complete": result.complete,
+            "incomplete_why": result.incomplete_why, "realtime": realtime}))
     return 1 if result.error else 0
+
+
+def _rcvbuf_text(source: Any) -> str:
+    """``; receive buffer N bytes granted (how, ~S s of a full bus)`` for a socket source."""
+    from otsm_tools.trace.record import seconds_buffered
+
+    got = getattr(source, "rcvbuf", None)
+    if not got:
+        return ""
+    return (f"; receive buffer {got} bytes granted ({source.rcvbuf_how}; ~"
+            f"{seconds_buffered(got):.1f} s of a fully loaded 1 Mbit/s bus)")
 
 
 # ----------------------------------------------------------------------------------- report
@@ -204,9 +236,15 @@ def info_dict(path: str | Path, progress: bool | None = None) -> dict[str, Any]:
             "count": ch.count,
             "rate_hz": round((ch.count - 1) / span, 3) if ch.count > 1 and span > 0 else None,
         })
+    from otsm_tools.trace.integrity import recording_state
+
+    rec = recording_state(reader.metadata, st.truncated)
     return {
         "path": str(path),
         "bytes": st.file_bytes,
+        "recording": rec.label(),
+        "recording_complete": rec.complete,
+        "recorder_lost": rec.lost,
         "complete": st.complete,
         "footer": st.footer,
         "truncated": st.truncated,
@@ -235,6 +273,10 @@ def cmd_info(args: argparse.Namespace) -> int:
         return 0
     state = "complete" if info["complete"] else f"TRUNCATED: {info['detail']}"
     print(f"file:     {info['path']} ({info['bytes']} bytes, {info['chunks']} chunks, {state})")
+    print(f"recording: {info['recording']}")
+    if info["truncated"]:
+        print(f"hint:     `{PROG} recover {info['path']} OUT.mcap` rewrites what it holds as a "
+              "complete, indexed MCAP that every MCAP reader opens")
     print(f"time:     {info['start_utc']} .. {info['end_utc']} ({info['duration_s']:.3f} s)")
     print(f"messages: {info['messages']}")
     print("channels:")
@@ -249,6 +291,22 @@ def cmd_info(args: argparse.Namespace) -> int:
             shown = lines[0] if len(lines[0]) <= 90 else lines[0][:87] + "..."
             more = f"  ({len(lines)} lines)" if len(lines) > 1 else ""
             print(f"    {k}: {shown}{more}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------- recover
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from otsm_tools.trace.mcap_io import recover
+
+    res = recover(args.trace, args.out, compression=args.compression,
+                  progress=_progress(args), warn=lambda _t: None)
+    st = res.status
+    how = ("the file was complete; copied" if st.complete else
+           f"cut at byte {st.good_bytes} of {st.file_bytes} ({st.detail})")
+    print(f"{PROG} recover: {res.messages} messages on {res.channels} channels -> {res.out} "
+          f"({how}); every message up to the last complete chunk, indexed", file=sys.stderr)
     return 0
 
 
@@ -387,6 +445,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--timestamps", choices=("software", "hardware"), default="software",
                    help="SocketCAN receive timestamps: kernel software (SO_TIMESTAMPNS) or the "
                    "driver's raw hardware stamps where it gives them")
+    r.add_argument("--drain-s", type=float, default=5.0,
+                   help="on SIGTERM/SIGINT read the socket until it is empty, for at most S "
+                   "seconds, before closing the file (default %(default)s)")
+    r.add_argument("--rcvbuf-mib", type=float, default=32.0,
+                   help="socket receive buffer to ask for, MiB (SO_RCVBUFFORCE where "
+                   "permitted, else SO_RCVBUF; the granted size is logged and recorded; "
+                   "default %(default)s)")
+    r.add_argument("--priority", type=int,
+                   help="SCHED_FIFO priority (default: 10 below the lowest realtime.priority "
+                   "of the --config files, else 70: under the control loops, above ordinary "
+                   "processes)")
+    r.add_argument("--no-rt", action="store_true",
+                   help="keep the normal scheduling policy (the recorder may then be starved "
+                   "by SCHED_FIFO loops; losses are counted)")
     r.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     r.add_argument("--self-test-rate", type=float, help=argparse.SUPPRESS)
     r.add_argument("--self-test-count", type=int, help=argparse.SUPPRESS)
@@ -427,6 +499,14 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--json", action="store_true")
     common(i)
     i.set_defaults(func=cmd_info)
+
+    rc = sub.add_parser("recover", help="rewrite a file a killed recorder left as a "
+                        "complete, indexed MCAP")
+    rc.add_argument("trace", help="the truncated MCAP file")
+    rc.add_argument("out", help="the MCAP file to write (not the input)")
+    rc.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    common(rc)
+    rc.set_defaults(func=cmd_recover)
 
     e = sub.add_parser("export", help="csv or candump log")
     e.add_argument("trace")

@@ -229,6 +229,8 @@ class TraceMessage:
     log_time: int
     data: bytes
     schema_name: str
+    channel_id: int = -1
+    publish_time: int = 0
 
     def json(self) -> Any:
         return json.loads(self.data)
@@ -245,6 +247,7 @@ class ChannelInfo:
     count: int = 0
     first_ns: int | None = None
     last_ns: int | None = None
+    schema_encoding: str = ""
 
 
 @dataclass
@@ -371,7 +374,8 @@ class TraceReader:
                             ch.first_ns = rec.log_time
                         ch.last_ns = rec.log_time
                         if wanted is None or ch.topic in wanted:
-                            yield TraceMessage(ch.topic, rec.log_time, rec.data, ch.schema_name)
+                            yield TraceMessage(ch.topic, rec.log_time, rec.data, ch.schema_name,
+                                               rec.channel_id, rec.publish_time)
             if st.complete:
                 st.footer = self._has_footer(f, size)
         prog.done()
@@ -430,6 +434,7 @@ class TraceReader:
                         sch.name if sch else "",
                         sch.data if sch else b"",
                         dict(rec.metadata),
+                        schema_encoding=sch.encoding if sch else "",
                     )
             elif isinstance(rec, Message):
                 out.append(rec)
@@ -471,6 +476,81 @@ _SKIP_OPCODES = frozenset(
 )
 
 
+# ---------------------------------------------------------------------------------- recovery
+
+
+@dataclass
+class RecoverResult:
+    """What ``recover`` kept: messages and channels written, and the source's integrity."""
+
+    source: str
+    out: str
+    messages: int
+    channels: int
+    status: ReadStatus
+
+
+def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
+            compression: str = "zstd", progress: bool | None = None,
+            warn: Callable[[str], None] | None = None) -> RecoverResult:
+    """Rewrite the readable part of ``src`` (every message up to its last complete chunk) as a
+    complete, indexed MCAP at ``dst`` that any MCAP reader opens, seeking ones included.
+
+    Why: a recorder killed with SIGKILL leaves chunks but no DataEnd, summary or indexes; the
+    ``mcap`` library's default reader then fails on the cut. Schemas, channels (with their
+    metadata), messages (log and publish times, file order) and metadata records are copied as
+    they are; a ``recovered`` metadata record says from what and how much. A complete ``src``
+    is copied too (the result is equivalent).
+    """
+    if os.path.abspath(src) == os.path.abspath(dst):
+        raise TraceError(dst, "recover writes a new file: OUT must not be IN")
+    reader = TraceReader(src, progress=progress, warn=warn)
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}")
+    tmp = Path(f"{dst}.part")
+    try:
+        f = open(tmp, "wb")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        raise TraceError(dst, f"cannot create: {exc.strerror or exc}") from exc
+    n = 0
+    try:
+        with f:
+            w = Writer(f, compression=COMPRESSIONS[compression])
+            w.start(profile="", library="otsm-trace recover")
+            sids: dict[tuple[str, str, bytes], int] = {}
+            cids: dict[int, int] = {}
+            seq = 0
+            for m in reader.messages():
+                cid = cids.get(m.channel_id)
+                if cid is None:
+                    ch = reader.channels[m.channel_id]
+                    key = (ch.schema_name, ch.schema_encoding, ch.schema)
+                    sid = sids.get(key)
+                    if sid is None:
+                        sid = sids[key] = w.register_schema(ch.schema_name, ch.schema_encoding,
+                                                            ch.schema)
+                    cid = cids[m.channel_id] = w.register_channel(
+                        ch.topic, ch.message_encoding, sid, dict(ch.metadata))
+                w.add_message(cid, m.log_time, m.data, m.publish_time or m.log_time, seq)
+                seq += 1
+                n += 1
+            st = reader.status
+            for name, rec in reader.metadata.items():
+                w.add_metadata(name, rec)
+            w.add_metadata("recovered", {
+                "from": str(src), "bytes_read": str(st.good_bytes), "bytes": str(st.file_bytes),
+                "chunks": str(st.chunks), "complete": str(st.complete).lower(),
+                "detail": st.detail, "messages": str(n),
+            })
+            w.finish()
+        os.replace(tmp, dst)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise TraceError(dst, f"cannot write: {exc.strerror or exc}") from exc
+    return RecoverResult(str(src), str(dst), n, len(cids), reader.status)
+
+
 def _warn_stderr(text: str) -> None:
     print(f"warning: {text}", file=sys.stderr)
 
@@ -480,8 +560,10 @@ __all__ = [
     "ChannelInfo",
     "Progress",
     "ReadStatus",
+    "RecoverResult",
     "TraceError",
     "TraceMessage",
     "TraceReader",
     "TraceWriter",
+    "recover",
 ]

@@ -52,11 +52,34 @@ from otsm_rt import codec
 from otsm_rt.codec import MsgType, Reject
 from otsm_tools.trace import schemas as ts
 from otsm_tools.trace.frames import Gate
+from otsm_tools.trace.integrity import LOSS_SCHEMA, LOSS_SCHEMA_NAME, TOPIC_LOSS
 from otsm_tools.trace.mcap_io import DEFAULT_CHUNK_SIZE, TraceError, TraceWriter
 
 NS = 1_000_000_000
 RATE_LIMIT_NS = NS  # at most one /log line per key and second of receive time
 DEFAULT_QUEUE = 200_000
+#: Socket receive buffer asked for (the kernel doubles it for its bookkeeping). A queued classic
+#: CAN frame costs one sk_buff, FRAME_TRUESIZE bytes of the buffer (measured: see
+#: seconds_buffered); a fully loaded 1 Mbit/s bus carries FULL_BUS_FPS 8-byte frames a second.
+DEFAULT_RCVBUF = 32 << 20
+FRAME_TRUESIZE = 768
+FULL_BUS_FPS = 8_000
+#: On SIGTERM/SIGINT the socket is drained until empty, for at most this long.
+DEFAULT_DRAIN_S = 5.0
+#: Without a config naming the loops' priority: SCHED_FIFO 70, below the shipped loops' 80.
+DEFAULT_PRIORITY = 70
+PRIORITY_BELOW_LOOPS = 10
+
+
+class LossMark:
+    """A queue item that is not a frame: *lost* frames (of *kind*) before the next one."""
+
+    __slots__ = ("kind", "lost", "total")
+
+    def __init__(self, kind: str, lost: int, total: int) -> None:
+        self.kind = kind
+        self.lost = lost
+        self.total = total
 
 
 # ----------------------------------------------------------------------------- axis models
@@ -155,6 +178,7 @@ class FrameRecorder:
         self._rej = w.channel(ts.TOPIC_REJECTED, ts.REJECTED_SCHEMA_NAME, ts.REJECTED_SCHEMA)
         self._log = w.channel(ts.TOPIC_LOG, ts.LOG_SCHEMA_NAME, ts.LOG_SCHEMA)
         self._decoded: dict[int, int] = {}  # arbitration id -> channel id
+        self._loss: int | None = None  # the /recorder/loss channel, made at the first loss
         self._dumps = ts.dumps
         self._raw_dict = ts.raw_dict
         self.gate = Gate()
@@ -193,6 +217,18 @@ class FrameRecorder:
                                       {"node": str(node), "arbitration_id": f"0x{aid:03X}"})
             self._decoded[aid] = cid
         write(cid, t_ns, dumps(d))
+
+    def loss(self, t_ns: int, mark: LossMark) -> None:
+        """A ``/recorder/loss`` message (and a /log warning): frames lost before ``t_ns``."""
+        cid = self._loss
+        if cid is None:
+            cid = self._loss = self.writer.channel(TOPIC_LOSS, LOSS_SCHEMA_NAME, LOSS_SCHEMA)
+        self.writer.write(cid, t_ns, self._dumps(
+            {"kind": mark.kind, "lost": mark.lost, "total": mark.total}))
+        where = "socket buffer overflowed" if mark.kind == "kernel" else "recorder queue full"
+        self.log(t_ns, ts.LOG_ERROR, f"recorder lost {mark.lost} frames ({where}; {mark.total} "
+                 f"{mark.kind} losses so far): the trace is incomplete here, not the bus",
+                 file=TOPIC_LOSS, key=("loss", mark.kind))
 
     def log(self, t_ns: int, level: int, message: str, name: str | None = None,
             file: str = "", key: Any = None) -> None:
@@ -387,6 +423,10 @@ CAN_RAW_FD_FRAMES = 5
 SO_TIMESTAMPNS = 35
 SO_TIMESTAMPING = 37
 SO_RXQ_OVFL = 40
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+SO_MEMINFO = 55
+SK_MEMINFO_DROPS = 8
+_MEMINFO_VARS = 9
 SOF_TIMESTAMPING_RX_HARDWARE = 1 << 2
 SOF_TIMESTAMPING_RX_SOFTWARE = 1 << 3
 SOF_TIMESTAMPING_SOFTWARE = 1 << 4
@@ -404,7 +444,8 @@ class SocketcanSource:
     python-can configured it.
     """
 
-    def __init__(self, bus: Any, timestamps: str = "software", rcvbuf: int = 8 << 20) -> None:
+    def __init__(self, bus: Any, timestamps: str = "software",
+                 rcvbuf: int = DEFAULT_RCVBUF) -> None:
         from can.interfaces.socketcan.socketcan import dissect_can_frame
 
         self.bus = bus
@@ -419,12 +460,8 @@ class SocketcanSource:
         s = self.sock
         with contextlib.suppress(OSError):
             s.setsockopt(SOL_CAN_RAW, CAN_RAW_FD_FRAMES, 1)
-        for opt in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
-            try:
-                s.setsockopt(socket.SOL_SOCKET, opt, rcvbuf)
-                break
-            except OSError:
-                continue
+        self.rcvbuf_requested = rcvbuf
+        self.rcvbuf_how = self._size_rcvbuf(rcvbuf)
         self.rcvbuf = s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         try:
             s.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
@@ -445,6 +482,46 @@ class SocketcanSource:
         s.settimeout(None)
         s.setblocking(True)
 
+    def _size_rcvbuf(self, want: int) -> str:
+        """SO_RCVBUFFORCE (CAP_NET_ADMIN: past net.core.rmem_max), else SO_RCVBUF (capped by
+        rmem_max); returns how, and notes a buffer smaller than asked for."""
+        s = self.sock
+        try:
+            s.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, want)
+            return "SO_RCVBUFFORCE"
+        except OSError as exc:
+            refused = exc.strerror or str(exc)
+        with contextlib.suppress(OSError):
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, want)
+        got = s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        if got < 2 * want:
+            self.notes.append(
+                f"receive buffer {got} bytes, not the {2 * want} asked for: SO_RCVBUFFORCE "
+                f"refused ({refused}), SO_RCVBUF is capped by net.core.rmem_max (raise it, or "
+                "give the recorder CAP_NET_ADMIN)")
+        return "SO_RCVBUF"
+
+    def read_drops(self) -> int:
+        """The socket's exact drop count now (sk_drops via SO_MEMINFO), not only as of the last
+        frame that carried SO_RXQ_OVFL; kept in :attr:`kernel_drops`."""
+        try:
+            raw = self.sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO_VARS * 4)
+        except OSError:
+            return self.kernel_drops
+        if len(raw) >= (SK_MEMINFO_DROPS + 1) * 4:
+            drops = struct.unpack_from("@I", raw, SK_MEMINFO_DROPS * 4)[0]
+            if drops > self.kernel_drops:
+                self.kernel_drops = drops
+        return self.kernel_drops
+
+    def queued_bytes(self) -> int | None:
+        """Bytes of frames waiting in the socket (SO_MEMINFO rmem_alloc), None if unknown."""
+        try:
+            raw = self.sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO_VARS * 4)
+        except OSError:
+            return None
+        return struct.unpack_from("@I", raw, 0)[0] if len(raw) >= 4 else None
+
     def recv(self, timeout: float) -> tuple[int, can.Message] | None:
         """One frame, waiting up to ``timeout`` s (None if none came)."""
         r, _, _ = select.select([self.sock], [], [], timeout)
@@ -462,14 +539,19 @@ class SocketcanSource:
         r, _, _ = select.select([self.sock], [], [], timeout)
         if not r:
             return []
-        out = []
+        out: list[tuple[int, Any]] = []
         recvmsg, anc, parse = self.sock.recvmsg, self._anc, self._parse
         for _ in range(max_frames):
             try:
                 item = recvmsg(CANFD_MTU, anc, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 break
-            out.append(parse(*item))
+            before = self.kernel_drops
+            frame = parse(*item)
+            if self.kernel_drops != before:  # the kernel dropped frames just before this one
+                lost = self.kernel_drops - before
+                out.append((frame[0], LossMark("kernel", lost, self.kernel_drops)))
+            out.append(frame)
         return out
 
     def _parse(self, cf: bytes, anc: list[tuple[int, int, bytes]], flags: int, addr: Any
@@ -729,26 +811,65 @@ class RecordResult:
     rx_cpu_s: float = 0.0  # the receive thread
     error: str = ""  # a write failure (the file holds what was written before it)
     notes: list[str] = dataclasses.field(default_factory=list)
+    drained: int = 0  # frames read from the socket after the stop request
+    drain_s: float = 0.0
+    drain_end: str = ""  # empty | frame after the stop | time bound (N s) | not drained
+    left_in_socket_bytes: int | None = None  # still queued when a bounded drain gave up
+    rcvbuf: int | None = None  # bytes the kernel granted (None: not a socket)
+    rcvbuf_how: str = ""
 
     @property
     def drops(self) -> int:
         return self.dropped_queue + self.dropped_kernel
 
+    @property
+    def complete(self) -> bool:
+        """Nothing lost that the recorder could know of, the file finished, the drain done."""
+        return not self.incomplete_why
+
+    @property
+    def incomplete_why(self) -> str:
+        why = []
+        if self.drops:
+            why.append(f"{self.drops} frames lost by the recorder (queue {self.dropped_queue}, "
+                       f"kernel {self.dropped_kernel})")
+        if self.drain_end not in DRAIN_DONE:
+            left = (f" with {self.left_in_socket_bytes} bytes still queued"
+                    if self.left_in_socket_bytes else "")
+            why.append(f"the stop drain did not empty the socket: {self.drain_end}{left}")
+        if self.error:
+            why.append(self.error)
+        return "; ".join(why)
+
     def summary(self) -> str:
         kd = str(self.dropped_kernel) if self.kernel_drops_counted else "not counted"
         rej = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items())) or "none"
         rate = self.frames / self.duration_s if self.duration_s > 0 else 0.0
+        verdict = "complete" if self.complete else f"INCOMPLETE: {self.incomplete_why}"
         return (f"otsm-trace record: {self.frames} frames ({rate:.0f}/s) -> {self.path} "
                 f"({self.messages} messages) in {self.duration_s:.2f} s; dropped {self.drops} "
-                f"(queue {self.dropped_queue}, kernel {kd}); rejected: {rej}; "
-                f"stopped by {self.stop_reason}")
+                f"(queue {self.dropped_queue}, kernel {kd}); drained {self.drained} at stop "
+                f"({self.drain_end or 'n/a'}); rejected: {rej}; stopped by "
+                f"{self.stop_reason}; trace {verdict}")
+
+
+#: How a drain that left nothing behind ends ("" = nothing to drain: the source ended).
+DRAIN_DONE = frozenset({"empty", "frame after the stop", ""})
+
+
+def seconds_buffered(rcvbuf: int) -> float:
+    """How long a granted receive buffer holds a fully loaded 1 Mbit/s bus (an estimate)."""
+    return rcvbuf / (FRAME_TRUESIZE * FULL_BUS_FPS)
 
 
 class Recorder:
     """One recording: a source (bus, or synthetic), a receive thread, the writer (caller's thread).
 
     ``run()`` returns when ``duration_s`` has elapsed, ``stop()`` was called, or SIGTERM/SIGINT
-    arrived (signal handlers are installed only when run in the main thread).
+    arrived (signal handlers are installed only when run in the main thread). On a stop the
+    receive thread drains the source until it is empty (frames stamped after the stop end it
+    too; at most ``drain_s``), the writer writes everything queued, and only then is the file
+    closed -- a frame on the bus before the stop is in the trace or counted as lost.
     """
 
     def __init__(
@@ -767,6 +888,8 @@ class Recorder:
         argv: Sequence[str] | None = None,
         flush_interval_s: float = 1.0,
         poll_s: float = 0.005,
+        drain_s: float = DEFAULT_DRAIN_S,
+        realtime: Mapping[str, str] | None = None,
     ) -> None:
         self.out = Path(out)
         self.source = source
@@ -778,17 +901,26 @@ class Recorder:
         self.queue_max = queue_max
         if not 0 <= poll_s <= 0.1:
             raise ValueError(f"poll interval must be within 0..100 ms, got {poll_s * 1e3:g} ms")
+        if not (math.isfinite(drain_s) and drain_s >= 0):
+            raise ValueError(f"drain time must be >= 0 seconds, got {drain_s:g}")
         self.poll_s = poll_s
+        self.drain_s = drain_s
+        self.realtime = dict(realtime or {})
         self.argv = list(argv) if argv is not None else list(sys.argv)
         self.ready = threading.Event()
         self._stop = threading.Event()
         self._stop_reason = ""
+        self._stop_ns = 0  # wall time of the stop request (frames stamped later end the drain)
         self._rx_stop = threading.Event()
-        self._q: queue.SimpleQueue[tuple[int, can.Message]] = queue.SimpleQueue()
+        self._q: queue.SimpleQueue[tuple[int, Any]] = queue.SimpleQueue()
         self.dropped = 0
+        self._unmarked_queue_drops = 0  # queue drops not yet announced by a LossMark
         self.rx_errors = 0
         self.rx_cpu_s = 0.0
         self.max_queue = 0
+        self.drained = 0
+        self.drain_end = ""
+        self.drain_took_s = 0.0
         self.writer = TraceWriter(out, chunk_size=chunk_size, compression=compression,
                                   flush_interval_s=flush_interval_s)
         self.recorder = FrameRecorder(self.writer, models_from_configs(self.configs))
@@ -801,6 +933,7 @@ class Recorder:
     def _write_metadata(self, chunk_size: int, compression: str) -> None:
         w = self.writer
         src = self.source
+        rcvbuf = getattr(src, "rcvbuf", None)
         w.metadata("recording", {
             "interface": str(self.interface), "channel": str(self.channel),
             "started_utc": datetime.now(UTC).isoformat(timespec="microseconds"),
@@ -809,8 +942,16 @@ class Recorder:
             "timestamps": getattr(src, "timestamps", "backend (msg.timestamp)"),
             "chunk_size": str(chunk_size), "compression": compression,
             "kernel_drop_counter": str(bool(getattr(src, "drop_counter", False))),
+            "rcvbuf_granted": str(rcvbuf) if rcvbuf is not None else "n/a",
+            "rcvbuf_requested": str(getattr(src, "rcvbuf_requested", "n/a")),
+            "rcvbuf_how": getattr(src, "rcvbuf_how", "n/a"),
+            "rcvbuf_full_bus_s": f"{seconds_buffered(rcvbuf):.2f}" if rcvbuf else "n/a",
+            "drain_s": f"{self.drain_s:g}",
+            "queue_max": str(self.queue_max),
             "notes": "; ".join(getattr(src, "notes", []) or []),
         })
+        if self.realtime:
+            w.metadata("recorder_realtime", self.realtime)
         w.metadata("versions", versions())
         w.metadata("host", host_info())
         write_config_metadata(w, self.configs)
@@ -828,6 +969,7 @@ class Recorder:
     def stop(self, reason: str = "stop()") -> None:
         if not self._stop.is_set():
             self._stop_reason = reason
+            self._stop_ns = time.time_ns()
             self._stop.set()
 
     def _rx_loop(self) -> None:
@@ -839,6 +981,7 @@ class Recorder:
         cpu0 = time.thread_time()
         try:
             self._rx_body(recv, put, qsize, cap, stop)
+            self._drain()
         finally:
             self.rx_cpu_s = time.thread_time() - cpu0
 
@@ -849,13 +992,39 @@ class Recorder:
             print(f"otsm-trace record: receive error ({self.rx_errors}): {exc}", file=sys.stderr)
         time.sleep(0.01)
 
+    def _offer(self, items: list[tuple[int, Any]]) -> None:
+        """Queue what fits; count the rest as dropped and announce them before the next frame
+        that does fit (a LossMark), so the trace says where it has a hole."""
+        n = self._q.qsize()
+        room = self.queue_max - n
+        if self._unmarked_queue_drops and room > 0 and items:
+            self._q.put((items[0][0], LossMark("queue", self._unmarked_queue_drops,
+                                               self.dropped)))
+            self._unmarked_queue_drops = 0
+            room -= 1
+            n += 1
+        if len(items) > room:
+            lost = sum(1 for _, m in items[max(room, 0):] if m.__class__ is not LossMark)
+            self.dropped += lost
+            self._unmarked_queue_drops += lost
+            items = items[: max(room, 0)]
+        n += len(items)
+        if n > self.max_queue:
+            self.max_queue = n
+        put = self._q.put
+        for it in items:
+            put(it)
+
     def _rx_body(self, recv: Any, put: Any, qsize: Any, cap: int, stop: threading.Event
                  ) -> None:
         batch = getattr(self.source, "recv_batch", None)
         if batch is not None and self.poll_s > 0:
-            self._rx_batches(batch, put, qsize, cap, stop)
+            self._rx_batches(batch, stop)
             return
+        src = self.source
+        offer = self._offer
         while not stop.is_set():
+            before = src.kernel_drops
             try:
                 item = recv(0.1)
             except (can.CanError, OSError) as exc:
@@ -863,19 +1032,17 @@ class Recorder:
                 continue
             if item is None:
                 continue
-            n = qsize()
-            if n >= cap:
-                self.dropped += 1
-                continue
-            if n > self.max_queue:
-                self.max_queue = n
-            put(item)
+            after = src.kernel_drops
+            if after != before:
+                offer([(item[0], LossMark("kernel", after - before, after)), item])
+            else:
+                offer([item])
 
-    def _rx_batches(self, batch: Any, put: Any, qsize: Any, cap: int,
-                    stop: threading.Event) -> None:
+    def _rx_batches(self, batch: Any, stop: threading.Event) -> None:
         """Kernel-stamped sources: wake at most every ``poll_s`` and drain the socket."""
         sleep = time.sleep
         poll = self.poll_s
+        offer = self._offer
         while not stop.is_set():
             try:
                 items = batch(0.1)
@@ -884,18 +1051,43 @@ class Recorder:
                 continue
             if not items:
                 continue
-            n = qsize()
-            room = cap - n
-            if len(items) > room:
-                self.dropped += len(items) - max(room, 0)
-                items = items[: max(room, 0)]
-            n += len(items)
-            if n > self.max_queue:
-                self.max_queue = n
-            for it in items:
-                put(it)
+            offer(items)
             if len(items) < 1024:
                 sleep(poll)
+
+    def _drain(self) -> None:
+        """After the stop: read the source until it is empty, a frame stamped after the stop
+        arrives, or ``drain_s`` passed. Everything read is queued for the writer."""
+        src = self.source
+        batch = getattr(src, "recv_batch", None)
+        t0 = time.monotonic()
+        deadline = t0 + self.drain_s
+        until_ns = self._stop_ns or time.time_ns()
+        end = "empty"
+        n = 0
+        while True:
+            if time.monotonic() >= deadline:
+                end = f"time bound ({self.drain_s:g} s)"
+                break
+            try:
+                if batch is not None:
+                    items = batch(0.0)
+                else:
+                    one = src.recv(0.0)
+                    items = [one] if one is not None else []
+            except (can.CanError, OSError) as exc:
+                end = f"receive error ({exc})"
+                break
+            if not items:
+                break
+            n += sum(1 for _, m in items if m.__class__ is not LossMark)
+            self._offer(items)
+            if items[-1][0] > until_ns:
+                end = "frame after the stop"
+                break
+        self.drained = n
+        self.drain_end = end
+        self.drain_took_s = time.monotonic() - t0
 
     def run(self) -> RecordResult:
         installed: list[tuple[int, Any]] = []
@@ -910,19 +1102,27 @@ class Recorder:
         deadline = t0 + self.duration_s if self.duration_s is not None else None
         rx = threading.Thread(target=self._rx_loop, name="otsm-trace-rx", daemon=True)
         rx.start()
+        rcvbuf = getattr(self.source, "rcvbuf", None)
         self.recorder.log(time.time_ns(), ts.LOG_INFO, f"recording started: interface "
-                          f"{self.interface} channel {self.channel}")
+                          f"{self.interface} channel {self.channel}"
+                          + (f"; receive buffer {rcvbuf} bytes granted "
+                             f"({getattr(self.source, 'rcvbuf_how', '?')}, ~"
+                             f"{seconds_buffered(rcvbuf):.1f} s of a fully loaded 1 Mbit/s bus)"
+                             if rcvbuf else ""))
         self.ready.set()
         get = self._q.get
         get_nowait = self._q.get_nowait
         record = self.recorder.record
+        loss = self.recorder.loss
         writer = self.writer
         Empty = queue.Empty
         error = ""
         poll = self.poll_s
+        stopping = False
+        join_s = self.drain_s + 2.0
         try:
             while True:
-                if poll > 0:
+                if poll > 0 or stopping:
                     # batches: the writer wakes ~1/poll times a second, not once per frame
                     n = 0
                     while n < 5000:
@@ -930,35 +1130,50 @@ class Recorder:
                             t_ns, msg = get_nowait()
                         except Empty:
                             break
-                        record(msg, t_ns)
+                        if msg.__class__ is LossMark:
+                            loss(t_ns, msg)
+                        else:
+                            record(msg, t_ns)
                         n += 1
                     if n < 5000:
-                        time.sleep(poll)
+                        # never spin: at SCHED_FIFO a busy writer would starve the receive
+                        # thread (same priority, one CPU) and the drain would never end
+                        time.sleep(poll if not stopping else 0.001)
                 else:
                     try:
                         t_ns, msg = get(timeout=0.05)
                     except Empty:
                         pass
                     else:
-                        record(msg, t_ns)
                         for _ in range(2000):  # drain a burst without re-checking the clock
+                            if msg.__class__ is LossMark:
+                                loss(t_ns, msg)
+                            else:
+                                record(msg, t_ns)
                             try:
                                 t_ns, msg = get_nowait()
                             except Empty:
                                 break
-                            record(msg, t_ns)
                 writer.maybe_flush()
-                if self._stop.is_set():
-                    break
-                if deadline is not None and time.monotonic() >= deadline:
-                    self._stop_reason = f"--duration {self.duration_s:g} s"
+                if not stopping:
+                    if deadline is not None and time.monotonic() >= deadline \
+                            and not self._stop.is_set():
+                        self._stop_reason = f"--duration {self.duration_s:g} s"
+                        self._stop_ns = time.time_ns()
+                        self._stop.set()
+                    if self._stop.is_set():
+                        stopping = True  # the receive thread drains the socket, then ends
+                        self._rx_stop.set()
+                        rx_deadline = time.monotonic() + join_s
+                elif (not rx.is_alive() or time.monotonic() >= rx_deadline) \
+                        and self._q.qsize() == 0:
                     break
         except OSError as exc:  # disk full, file system gone: stop, say so, keep what is there
             error = f"{self.out}: write failed: {exc.strerror or exc}"
             self._stop_reason = "write error"
         finally:
             self._rx_stop.set()
-            rx.join(timeout=2.0)
+            rx.join(timeout=join_s)
             for sig, old in installed:
                 signal.signal(sig, old)
         if not error:
@@ -968,56 +1183,138 @@ class Recorder:
                         t_ns, msg = get_nowait()
                     except Empty:
                         break
-                    record(msg, t_ns)
+                    if msg.__class__ is LossMark:
+                        loss(t_ns, msg)
+                    else:
+                        record(msg, t_ns)
             except OSError as exc:
                 error = f"{self.out}: write failed: {exc.strerror or exc}"
+        src = self.source
+        read_drops = getattr(src, "read_drops", None)
+        marked_kernel = int(getattr(src, "kernel_drops", 0))
+        kernel = read_drops() if read_drops is not None else marked_kernel
+        left = None
+        if self.drain_end.startswith("time bound"):
+            queued = getattr(src, "queued_bytes", None)
+            left = queued() if queued is not None else None
         duration = time.monotonic() - t0
         result = RecordResult(
             path=str(self.out), frames=self.recorder.frames, messages=0,
             dropped_queue=self.dropped,
-            dropped_kernel=int(getattr(self.source, "kernel_drops", 0)),
-            kernel_drops_counted=bool(getattr(self.source, "drop_counter", False)),
+            dropped_kernel=kernel,
+            kernel_drops_counted=bool(getattr(src, "drop_counter", False)),
             duration_s=duration, rejected=dict(self.recorder.rejected),
             max_queue=self.max_queue, stop_reason=self._stop_reason or "end",
-            notes=list(getattr(self.source, "notes", []) or []),
+            notes=list(getattr(src, "notes", []) or []),
+            drained=self.drained, drain_s=self.drain_took_s,
+            drain_end=self.drain_end or ("not drained" if rx.is_alive() else ""),
+            left_in_socket_bytes=left, rcvbuf=getattr(src, "rcvbuf", None),
+            rcvbuf_how=getattr(src, "rcvbuf_how", ""),
         )
         result.messages = writer.messages
         if error:
+            result.error = error
             writer.abort()  # the mcap writer's state is unknown now: no summary over it
         else:
             try:
-                level = ts.LOG_WARNING if result.drops else ts.LOG_INFO
-                self.recorder.log(time.time_ns(), level, result.summary())
+                now = time.time_ns()
+                if kernel > marked_kernel:  # dropped after the last frame the socket queued
+                    loss(now, LossMark("kernel", kernel - marked_kernel, kernel))
+                if self._unmarked_queue_drops:
+                    loss(now, LossMark("queue", self._unmarked_queue_drops, self.dropped))
+                level = ts.LOG_INFO if result.complete else ts.LOG_ERROR
+                self.recorder.log(now, level, result.summary())
                 writer.metadata("recording_end", {
                     "frames": str(result.frames), "dropped_queue": str(result.dropped_queue),
                     "dropped_kernel": str(result.dropped_kernel)
                     if result.kernel_drops_counted else "not counted",
+                    "lost": str(result.drops),
+                    "complete": "true" if result.complete else "false",
+                    "incomplete_why": result.incomplete_why,
                     "duration_s": f"{duration:.6f}", "stop_reason": result.stop_reason,
+                    "stop_utc": datetime.fromtimestamp((self._stop_ns or now) / NS, UTC)
+                    .isoformat(timespec="microseconds"),
+                    "drained": str(result.drained), "drain_s": f"{result.drain_s:.6f}",
+                    "drain_end": result.drain_end,
+                    "left_in_socket_bytes": str(left) if left is not None else "n/a",
                     "rejected_json": json.dumps(result.rejected),
                     "max_queue": str(result.max_queue), "rx_errors": str(self.rx_errors),
-                    "hw_timestamps": str(getattr(self.source, "hw_stamps", 0)),
+                    "hw_timestamps": str(getattr(src, "hw_stamps", 0)),
                 })
                 result.messages = writer.messages
                 writer.close()
             except OSError as exc:
-                error = f"{self.out}: write failed: {exc.strerror or exc}"
+                result.error = f"{self.out}: write failed: {exc.strerror or exc}"
                 writer.abort()
-        result.error = error
         result.cpu_s = time.process_time() - cpu0
         result.writer_cpu_s = time.thread_time() - wcpu0
         result.rx_cpu_s = self.rx_cpu_s
         return result
 
 
+# ----------------------------------------------------------------------------- priority
+
+
+def default_priority(configs: Sequence[LoadedConfig]) -> int:
+    """SCHED_FIFO priority for the recorder: PRIORITY_BELOW_LOOPS under the lowest loop
+    priority of the given controller/plant configs (so the control loops always preempt it),
+    DEFAULT_PRIORITY without one; never below 1 (still above every SCHED_OTHER process)."""
+    prios = []
+    for c in configs:
+        objs = [c.obj.controller, c.obj.plant] if c.kind == "scenario" else [c.obj]
+        for o in objs:
+            rt = getattr(o, "realtime", None)
+            p = getattr(rt, "priority", None)
+            if rt is not None and getattr(rt, "enabled", True) and isinstance(p, int):
+                prios.append(p)
+    if not prios:
+        return DEFAULT_PRIORITY
+    return max(1, min(prios) - PRIORITY_BELOW_LOOPS)
+
+
+def setup_priority(priority: int | None) -> dict[str, str]:
+    """Run this process (its threads to come) at SCHED_FIFO ``priority``; None: leave it.
+
+    Why: the loops it records run at SCHED_FIFO; an ordinary recorder is starved behind them
+    (on one CPU for seconds), its socket overflows and the trace has holes. The loops are
+    event-driven and idle most of the time, so a recorder just below them costs them nothing.
+    Refused (no CAP_SYS_NICE / RLIMIT_RTPRIO, an RT-group cgroup): a warning on stderr, the
+    recording goes on at the normal policy. Returns what it got, for the trace's metadata.
+    """
+    import logging
+    import types
+
+    from otsm_rt import rt
+
+    if priority is None:
+        return {"requested": "none", "sched": rt.policy_name(os.sched_getscheduler(0)),
+                "priority": str(os.sched_getparam(0).sched_priority)}
+    quiet = logging.getLogger("otsm.trace.realtime")
+    quiet.propagate = False
+    quiet.addHandler(logging.NullHandler())
+    cfg = types.SimpleNamespace(enabled=True, priority=priority, mlockall=False, gc="off",
+                                timer_slack_ns=None, cpus=None)
+    report = rt.setup_realtime(cfg, quiet)
+    out = {"requested": f"SCHED_FIFO/{priority}", "sched": report.sched,
+           "priority": str(report.priority)}
+    if report.warnings:
+        out["warning"] = "; ".join(report.warnings)
+        print(f"otsm-trace record: WARNING: cannot run at SCHED_FIFO/{priority} "
+              f"({out['warning']}); recording at {report.sched}: the real-time loops may "
+              "starve it and frames may be lost (counted)", file=sys.stderr, flush=True)
+    return out
+
+
 def open_source(interface: str | None, channel: Any, timestamps: str,
-                bus_kwargs: Mapping[str, Any] | None = None) -> tuple[Any, Any]:
+                bus_kwargs: Mapping[str, Any] | None = None,
+                rcvbuf: int = DEFAULT_RCVBUF) -> tuple[Any, Any]:
     """Open the bus like every otsm-rt process (:func:`otsm_rt.bus.open_bus`, no filters)."""
     from otsm_rt.bus import open_bus
 
     kwargs = dict(bus_kwargs or {})
     bus = open_bus(None, interface, channel, **kwargs)
     if type(bus).__name__ == "SocketcanBus" and getattr(bus, "socket", None) is not None:
-        return bus, SocketcanSource(bus, timestamps)
+        return bus, SocketcanSource(bus, timestamps, rcvbuf)
     return bus, BusSource(bus)
 
 

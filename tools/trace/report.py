@@ -21,6 +21,15 @@ Definitions
                        nominal period comes from the recorded controller config, else the
                        median inter-arrival time. Counter gaps are reported separately
                        (``encoder_gaps``): a late frame is a timing gap, a lost frame both.
+    recorder losses    frames the recorder itself lost (``/recorder/loss``, see
+                       :mod:`otsm_tools.trace.integrity`). A gap that spans such a loss is
+                       the recorder's, not the wire's: the sequence check restarts after it
+                       (no WRONG_SEQUENCE/REPEATED for it) and the encoder interval across it
+                       is counted in ``recorder_gaps``, not as missed periods or jitter. The
+                       header says ``incomplete`` whenever the recorder did.
+    per axis           every figure also per axis (``axes``); ``reaction_latency_us`` pools
+                       all axes, ``reaction_latency_worst_axis`` names the axis owning the
+                       largest latency and gives its own distribution.
     percentiles        linear interpolation between ranks (numpy's default, the same as
                        :func:`otsm_rt.stats.percentile_sorted`), in microseconds.
     bus load           exact bits of each classic frame incl. stuff bits, EOF and intermission
@@ -40,9 +49,10 @@ import numpy as np
 
 from otsm_rt import codec
 from otsm_rt.codec import MsgType
-from otsm_tools.trace.frames import Gate, iter_raw, recorded_sections
+from otsm_tools.trace.frames import Gate, message_from_raw, recorded_sections
+from otsm_tools.trace.integrity import TOPIC_LOSS, recording_state
 from otsm_tools.trace.mcap_io import TraceReader
-from otsm_tools.trace.schemas import TOPIC_SUFFIX, enum_name
+from otsm_tools.trace.schemas import TOPIC_RAW, TOPIC_SUFFIX, enum_name
 
 QUANTILES = (("p50", 50.0), ("p90", 90.0), ("p99", 99.0), ("p999", 99.9))
 DEFAULT_BITRATE = 1_000_000
@@ -76,6 +86,8 @@ class _Axis:
         self.enc_answered = [True] * 16
         self.enc_times: list[int] = []
         self.enc_counters: list[int] = []
+        self.enc_after_loss: list[bool] = []  # a recorder loss lies before this frame
+        self.after_loss = False
         self.lat_t: list[int] = []
         self.lat_us: list[float] = []
         self.commands = 0
@@ -126,6 +138,7 @@ def report_dict(
     frames: dict[str, int] = {"total": 0, "decoded": 0, "rejected": 0, "error": 0,
                               "remote": 0, "extended": 0, "fd": 0}
     by_type: dict[str, int] = {}
+    by_id: dict[int, int] = {}  # every frame as received, by arbitration id
     rejected: dict[str, int] = {}
     # bus-load columns (classic frames only)
     bl_t: list[int] = []
@@ -137,7 +150,21 @@ def report_dict(
     t_first: int | None = None
     t_last: int | None = None
     pad = bytes(8)
-    for t_ns, msg in iter_raw(reader):
+    losses: list[dict[str, Any]] = []
+    loads = json.loads
+    for m in reader.messages((TOPIC_RAW, TOPIC_LOSS)):
+        t_ns = m.log_time
+        if m.topic == TOPIC_LOSS:
+            # the recorder lost frames here: whatever the next frames' counters and times say
+            # about the gap is the recorder's hole, not the bus
+            d = loads(m.data)
+            losses.append({"t_ns": t_ns, "kind": d.get("kind"), "lost": int(d.get("lost", 0))})
+            for v in gate.validators.values():
+                v.reset_sequence()
+            for ax in axes.values():
+                ax.after_loss = True
+            continue
+        msg = message_from_raw(loads(m.data), t_ns)
         frames["total"] += 1
         if t_first is None:
             t_first = t_ns
@@ -157,6 +184,8 @@ def report_dict(
             frames["remote"] += 1
         if msg.is_extended_id:
             frames["extended"] += 1
+        aid = msg.arbitration_id
+        by_id[aid] = by_id.get(aid, 0) + 1
         frame, reason, _detail, _stage = judge(msg)
         if reason is not None:
             frames["rejected"] += 1
@@ -178,6 +207,8 @@ def report_dict(
             c = frame.counter
             ax.enc_times.append(t_ns)
             ax.enc_counters.append(c)
+            ax.enc_after_loss.append(ax.after_loss)
+            ax.after_loss = False
             if accepted:  # a receiver drops a sequence reject: nothing can answer it
                 ax.enc_t[c] = t_ns
                 ax.enc_answered[c] = False
@@ -237,9 +268,16 @@ def report_dict(
     commands = {"total": 0, "paired": 0, "safe": 0, "fault": 0, "unanswered": 0,
                 "repeated_answer": 0}
     series: dict[str, Any] = {}
+    recorder_gaps_total = 0
     for node, ax in sorted(axes.items()):
         et = np.asarray(ax.enc_times, dtype=np.int64)
         per_us = np.diff(et) / 1000.0 if et.size > 1 else np.zeros(0)
+        # intervals spanning a recorder loss are holes in the trace, not bus timing
+        wire = ~np.asarray(ax.enc_after_loss[1:], dtype=bool) if et.size > 1 else \
+            np.zeros(0, dtype=bool)
+        rgaps = int(np.count_nonzero(~wire))
+        recorder_gaps_total += rgaps
+        per_us = per_us[wire]
         period_s = nominal.get(node)
         period_src = "config"
         if period_s is None and per_us.size:
@@ -254,7 +292,7 @@ def report_dict(
             missed = int(np.sum(np.maximum(np.rint(big / p_us) - 1, 1))) if big.size else 0
         cg = lost = rep = 0
         if len(ax.enc_counters) > 1:
-            d = np.diff(np.asarray(ax.enc_counters, dtype=np.int64)) % 16
+            d = (np.diff(np.asarray(ax.enc_counters, dtype=np.int64)) % 16)[wire]
             cg = int(np.count_nonzero(d > 1))
             lost = int(np.sum(d[d > 1] - 1))
             rep = int(np.count_nonzero(d == 0))
@@ -279,6 +317,7 @@ def report_dict(
             "missed_periods": missed,
             "encoder_gaps": {"timing_gaps": tgaps, "counter_gaps": cg, "lost_by_counter": lost,
                              "repeated": rep},
+            "recorder_gaps": rgaps,
             "encoder_frames": int(et.size),
             "commands": {"total": ax.commands, "paired": len(ax.lat_us),
                          "safe": ax.safe_commands, "fault": ax.fault_commands,
@@ -301,6 +340,9 @@ def report_dict(
                                  "enc_t_ns": et, "period_us": per_us}
     lat_all = np.concatenate(all_lat) if all_lat else np.zeros(0)
     per_all = np.concatenate(all_per) if all_per else np.zeros(0)
+    worst = max(((a["reaction_latency_us"]["max"], n) for n, a in axes_out.items()
+                 if a["reaction_latency_us"]["count"]), default=None)
+    rec_state = recording_state(reader.metadata, status.truncated)
 
     # ---- bus load
     from otsm_tools.trace.busload import bus_load, frame_bits
@@ -318,6 +360,7 @@ def report_dict(
     frames_out = dict(frames)
     frames_out["by_type"] = dict(sorted(by_type.items()))
     frames_out["lost_by_sequence"] = gate.lost_frames
+    frames_out["by_id"] = {f"0x{k:03X}": v for k, v in sorted(by_id.items())}
     out: dict[str, Any] = {
         "file": {
             "path": str(path),
@@ -328,8 +371,20 @@ def report_dict(
             "bytes": status.file_bytes,
             "chunks": status.chunks,
         },
+        "recorder": {
+            "complete": rec_state.complete,
+            "state": rec_state.label(),
+            "lost": rec_state.lost,
+            "losses": len(losses),
+            "lost_marked": sum(x["lost"] for x in losses),
+            "first_loss_s": round((losses[0]["t_ns"] - (t_first or losses[0]["t_ns"])) / NS, 6)
+            if losses else None,
+            "recorder_gaps": recorder_gaps_total,
+        },
         "duration_s": round((t_last - t_first) / NS, 6) if t_first is not None and t_last else 0.0,
         "reaction_latency_us": summarize(lat_all),
+        "reaction_latency_worst_axis": None if worst is None else {
+            "axis": worst[1], **axes_out[worst[1]]["reaction_latency_us"]},
         "encoder_period_us": summarize(per_all),
         "missed_periods": missed_total,
         "encoder_gaps": gaps_total,
@@ -387,8 +442,13 @@ def format_text(rep: dict[str, Any]) -> str:
     lines = []
     f = rep["file"]
     state = "complete" if f["complete"] else f"TRUNCATED ({f['detail']})"
+    rs = rep["recorder"]
     lines.append(f"trace {f['path']}: {state}, {rep['duration_s']:.3f} s, "
-                 f"{rep['frames']['total']} frames")
+                 f"{rep['frames']['total']} frames; recording {rs['state']}")
+    if rs["losses"] or rs["recorder_gaps"]:
+        lines.append(f"recorder losses: {rs['lost_marked']} frames in {rs['losses']} losses "
+                     f"(first at {rs['first_loss_s']} s), {rs['recorder_gaps']} encoder gaps "
+                     "span them: the recorder's holes, not counted as bus faults below")
     if rep.get("scenario"):
         lines.append(f"scenario: {rep['scenario'].get('name')}")
     head = f"{'':28s}{'count':>9s}{'p50':>10s}{'p90':>10s}{'p99':>10s}{'p99.9':>10s}{'max':>10s}"
@@ -398,7 +458,12 @@ def format_text(rep: dict[str, Any]) -> str:
                 f"{_fmt(s['p99']):>10s}{_fmt(s['p999']):>10s}{_fmt(s['max']):>10s}")
 
     lines.append(head)
-    lines.append(row("reaction latency [us]", rep["reaction_latency_us"]))
+    worst = rep.get("reaction_latency_worst_axis")
+    if len(rep["axes"]) > 1 and worst:
+        lines.append(row(f"reaction latency [us] axis{worst['axis']} (worst)", worst))
+        lines.append(row("  all axes pooled", rep["reaction_latency_us"]))
+    else:
+        lines.append(row("reaction latency [us]", rep["reaction_latency_us"]))
     lines.append(row("encoder period [us]", rep["encoder_period_us"]))
     if len(rep["axes"]) > 1:
         for n, a in rep["axes"].items():
@@ -441,7 +506,9 @@ def format_text(rep: dict[str, Any]) -> str:
     if rec:
         lines.append(f"recorder: {rec.get('frames')} frames, dropped queue "
                      f"{rec.get('dropped_queue')} kernel {rec.get('dropped_kernel')}, stopped by "
-                     f"{rec.get('stop_reason')}")
+                     f"{rec.get('stop_reason')}"
+                     + (f", drained {rec['drained']} at stop ({rec.get('drain_end')})"
+                        if "drained" in rec else ""))
     elif not f["complete"]:
         lines.append("recorder: no end record (the recorder did not finish the file)")
     return "\n".join(lines)
