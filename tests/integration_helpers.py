@@ -332,7 +332,7 @@ class Bench:
         self.recorder = Child("recorder", [
             py, "-m", "otsm_tools.trace", "record", "--interface", "socketcan", "--channel",
             CHANNEL, "--out", str(self.mcap), "--config", str(cpath), "--config", str(ppath),
-            "--meta", f"scenario={scn.name}"], out)
+            "--meta", f"scenario={scn.name}", *RT_FLAGS], out)  # FIFO below the loops, or not
         self.controller = Child("controller", [
             py, "-m", "otsm_rt.controller", "--config", str(cpath), "--interface", "socketcan",
             "--channel", CHANNEL, "--auto-enable", *RT_FLAGS, *controller_args], out)

@@ -733,8 +733,13 @@ def test_sigterm_stops_a_virtual_run_in_order(tmp_path: Path) -> None:
 # and not the controller, so the strict 3-period feedback timeout latches FEEDBACK_TIMEOUT. Here
 # the point is the bench and its report, not the watchdog (tests/test_integration_vcan.py
 # tests that), so both timeouts are raised explicitly -- the bench's own --set path.
+# The same stalls hold the last command for up to ~55 ms: the axis then runs off by up to
+# (U + Fc)/m * tau^2 / 2 = 15 * 0.055^2 / 2 = 0.023, out of the default 1e-2 band, and the bench
+# rightly calls such a run "not settled" (it left the band). These tests are about the bench,
+# not about the guest's timing, so they judge settling with a band the guest can hold.
+GUEST_TOL = ("--tol", "0.05")
 CALM = ("--set", "controller.watchdog.feedback_timeout_periods=100",
-        "--set", "plant.command_timeout_periods=100")
+        "--set", "plant.command_timeout_periods=100", *GUEST_TOL)
 
 
 def _check_trace(mcap: Path, report: dict) -> None:
@@ -764,7 +769,7 @@ def test_socketcan_bench_friction_json(tmp_path: Path) -> None:
     assert r["bus_gaps"]["encoder"]["timeout_ms"] == pytest.approx(100.0)  # the --set is used
     assert r["settled"] and r["ok"] and r["errors"] == []
     assert isinstance(r["settling_time_s"], float)
-    assert r["final_abs_x1"] < 1e-2  # the default --tol
+    assert r["final_abs_x1"] < 1e-2  # the shipped default --tol (the run judges with 0.05)
     assert r["max_abs_u"] <= FRICTION.controller.force_bound
     assert r["controller_faults"] == "none"
     assert r["rejected_frames"] == {}

@@ -272,3 +272,21 @@ def test_info_says_complete_or_incomplete_and_why(tmp_path: Path, capsys) -> Non
     assert f"recording: incomplete: {lost} frames lost by the recorder" in out
     info = trace.info_dict(p)
     assert info["recording_complete"] is False and info["recorder_lost"] == lost
+
+
+def test_a_refused_priority_is_a_warning_and_the_recording_goes_on(monkeypatch, capsys) -> None:
+    import errno
+    import os
+
+    from otsm_tools.trace.record import setup_priority
+
+    def refuse(*_a: Any) -> None:
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    got = setup_priority(70)
+    assert got["requested"] == "SCHED_FIFO/70" and got["sched"] != "SCHED_FIFO"
+    assert "EPERM" in got["warning"]
+    err = capsys.readouterr().err
+    assert "WARNING: cannot run at SCHED_FIFO/70" in err and "frames may be lost" in err
+    assert setup_priority(None)["requested"] == "none"
