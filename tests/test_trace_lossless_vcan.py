@@ -212,3 +212,47 @@ def test_recover_makes_a_sigkilled_recording_readable_by_the_mcap_library(fifo: 
     info = subprocess.run([sys.executable, "-m", "otsm_tools.trace", "info", str(out)],
                           capture_output=True, text=True, timeout=60)
     assert "recording: incomplete: recovered" in info.stdout, info.stdout
+
+
+def test_kernel_drops_are_counted_exactly_at_the_stop(fifo: None, tmp_path: Path) -> None:
+    """A tiny receive buffer, a stopped recorder and a burst: the socket overflows after the
+    last frame it queued, so no later frame carries the count (SO_RXQ_OVFL); the recorder
+    reads it at the stop. Kept + counted as lost = sent, exactly, and the trace says where."""
+    import can
+
+    from otsm_rt import codec
+    from otsm_rt.codec import AliveCounter
+    from otsm_tools.trace.integrity import TOPIC_LOSS
+    from otsm_tools.trace.report import report_dict
+
+    mcap = tmp_path / "tiny.mcap"
+    rec = Child("recorder", [
+        sys.executable, "-m", "otsm_tools.trace", "record", "--interface", "socketcan",
+        "--channel", CHANNEL, "--out", str(mcap), "--rcvbuf-mib", "0.02", "--json"], tmp_path)
+    rec.start()
+    try:
+        assert wait_ready([rec], READY_TIMEOUT_S) is None, rec.log_tail(30)
+        os.kill(rec.proc.pid, signal.SIGSTOP)
+        enc = AliveCounter()
+        sent = 2000
+        with can.Bus(interface="socketcan", channel=CHANNEL) as tx:
+            for k in range(sent):
+                tx.send(codec.encode(codec.Encoder(1e-3 * k, 0.0, 0, enc.next()), 0))
+        os.kill(rec.proc.pid, signal.SIGCONT)
+        assert rec.terminate(timeout=30) == 0, rec.log_tail(30)
+    finally:
+        if rec.returncode is None and rec.proc is not None:
+            rec.proc.kill()
+    res = json.loads(next(ln for ln in rec.log_path.read_text().splitlines()
+                          if ln.startswith("{")))
+    assert res["kernel_drops_counted"] and res["dropped_kernel"] > 0
+    assert res["frames"] + res["dropped_kernel"] == sent, res
+    assert res["complete"] is False and "lost by the recorder" in res["incomplete_why"]
+    reader = TraceReader(mcap, progress=False)
+    marks = [m.json() for m in reader.messages((TOPIC_LOSS,))]
+    assert sum(m["lost"] for m in marks) == res["dropped_kernel"]
+    assert reader.metadata["recording_end"]["lost"] == str(res["dropped_kernel"])
+    rep = report_dict(mcap)
+    assert rep["recorder"]["complete"] is False
+    assert rep["recorder"]["lost"] == res["dropped_kernel"]
+    assert rep["rejected_frames"] == {}  # the recorder's hole is no sequence fault
