@@ -8,6 +8,19 @@ Process layout (the writer never shares a process with a 1 ms loop):
   JSON and writes MCAP in small chunks (:class:`~otsm_tools.trace.mcap_io.TraceWriter`); it also
   handles SIGTERM/SIGINT, which finish the file properly (last chunk, summary, indexes).
 
+Nothing is lost silently (see :mod:`otsm_tools.trace.integrity` for how a trace says so):
+
+* on a stop the receive thread **drains** the socket until it is empty (``--drain-s`` bounds
+  it) before the file is closed: a recorder stalled behind real-time loops has seconds of
+  frames queued in its socket, all received before the stop;
+* the socket buffer is sized for seconds of a fully loaded bus (SO_RCVBUFFORCE where permitted,
+  else SO_RCVBUF; what the kernel granted is logged and recorded);
+* the kernel's drop count is read exactly at the stop (SO_MEMINFO), not only as SO_RXQ_OVFL on
+  a later frame; every loss, kernel or queue, is a ``/recorder/loss`` message where it
+  happened, and ``recording_end`` says ``complete`` or why not;
+* the CLI runs the recorder at SCHED_FIFO below the control loops (:func:`default_priority`),
+  so they preempt it but ordinary processes do not starve it.
+
 Timestamps (log time of every message = the frame's receive time, ns since the Unix epoch):
 
 * SocketCAN: python-can's socketcan backend enables ``SO_TIMESTAMPNS`` on its socket; the kernel
