@@ -22,6 +22,7 @@ from otsm_rt import log as olog
 from otsm_rt.config import ControllerConfig, load_controller_config
 from otsm_rt.controller import ControllerCore, run
 from otsm_rt.daemon import Daemon
+from otsm_rt.stats import format_id_counts
 
 __all__ = ["PROG", "ControllerDaemon", "build_parser", "main"]
 
@@ -81,6 +82,7 @@ class ControllerDaemon(Daemon):
                                                st["rejected_by_reason"].items()) or "none",
                    lost_frames=st["lost_frames"], error_frames=st["error_frames"],
                    send_failures=st["send_failures"], faults=st["faults"],
+                   frames_sent=format_id_counts(self.core.sent_by_id),
                    latency_p50_us=_r(lat["p50"]), latency_p99_us=_r(lat["p99"]),
                    latency_p999_us=_r(lat["p999"]), latency_max_us=_r(lat["max_all"]),
                    **usage)

@@ -48,7 +48,7 @@ from otsm_rt.codec import ControlCmd, Fault, MsgType, Reject, State, Target
 from otsm_rt.config import ControllerConfig
 from otsm_rt.reference import Reference
 from otsm_rt.regime import RegimeTracker
-from otsm_rt.stats import Ring
+from otsm_rt.stats import Ring, count_ids
 
 __all__ = [
     "ControllerCore",
@@ -158,6 +158,7 @@ class ControllerCore:
         self.error_frames = 0
         self.foreign_frames = 0
         self.send_failures = 0
+        self.sent_by_id: dict[int, int] = {}  # frames the socket took, by id (stats line)
         self.setpoint_rejected = 0
         self.latency_discarded = 0
         self.internal_errors = 0
@@ -239,6 +240,8 @@ class ControllerCore:
 
     def on_sent(self, msg: can.Message, t_wall: float) -> None:
         """The loop handed *msg* to the socket at wall time *t_wall* (receive-timestamp domain)."""
+        aid = msg.arbitration_id
+        self.sent_by_id[aid] = self.sent_by_id.get(aid, 0) + 1
         if self.consecutive_send_failures or self.bus_failing:
             self.consecutive_send_failures = 0
             if self.bus_failing:
@@ -720,6 +723,8 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
         notifier.stopping(f"stopping: {core.stop_reason}")
     final = core.shutdown()
     confirmed = send_final(bus, final)  # tried even on a failing bus; never raises
+    if confirmed:
+        count_ids(core.sent_by_id, final)
     olog.event(log, "stopped", reason=core.stop_reason, safe_command_confirmed=confirmed,
                faults=fault_names(core.faults))
     try:
