@@ -128,8 +128,8 @@ FRAME_FIELDS: dict[MsgType, tuple[FieldSpec, ...]] = {t: _frame_fields(t) for t 
 #: Derived fields per type: name -> (json type, description). Optional (absent when unknown).
 DERIVED: dict[MsgType, dict[str, tuple[str, str]]] = {
     MsgType.ENCODER: {
-        "x1": ("number", "position error: position - set-point position"),
-        "x2": ("number", "velocity error: velocity - set-point velocity"),
+        "x1": ("number", "position error x - x_ref(t): the set point followed as a ramp while ACTIVE (otsm_rt.reference)"),
+        "x2": ("number", "velocity error v - v_ref"),
         "s": ("number", "sliding variable of the configured law at (x1, x2)"),
         "period_us": ("number", "receive time since the previous Encoder frame of this axis"),
     },
