@@ -346,7 +346,7 @@ class Bench:
 
     def __exit__(self, *exc: object) -> None:
         for c in (self.controller, self.plant, self.recorder):
-            if c.proc is not None and c.returncode is None:
+            if c.alive():  # also a child the test killed and started again
                 c.terminate()
 
     def start(self) -> None:

@@ -50,6 +50,8 @@ class Child:
         env.update(self.env)
         env["NOTIFY_SOCKET"] = address
         env.setdefault("PYTHONUNBUFFERED", "1")
+        self.returncode = None  # a restarted child is running again: stop it on exit
+        self.ready = False
         try:
             with open(self.log_path, "wb") as log:
                 self.proc = subprocess.Popen(
