@@ -610,6 +610,30 @@ def _signals_blocked():
 # ----------------------------------------------------------------------------- the runner
 
 
+def resolve_cpu(cpu: int | None, pin: bool) -> int | None:
+    """The host CPU to pin a guest to (the most idle one unless given); ValueError if not ours."""
+    if pin and cpu is None:
+        cpu = pick_cpu()
+    if cpu is not None and cpu not in os.sched_getaffinity(0):
+        raise ValueError(
+            f"--cpu {cpu}: not one of this process's CPUs {sorted(os.sched_getaffinity(0))}"
+        )
+    return cpu
+
+
+def work_base(workdir: str | None) -> str:
+    """Where a run's temp dirs go: *workdir*, else $TMPDIR (or /tmp when it has odd characters)."""
+    if workdir:
+        return _safe_path(os.path.abspath(workdir), "work dir")
+    base = tempfile.gettempdir()
+    return base if _SAFE_PATH.match(base) else "/tmp"
+
+
+def new_token() -> str:
+    """The per-run marker the guest prefixes its ready/exit/setup-failed console lines with."""
+    return "OTSM-UML-" + secrets.token_hex(8)
+
+
 def run_guest(
     cmd: Sequence[str],
     cwd: str | None = None,
@@ -650,8 +674,6 @@ def run_guest(
     if not os.path.isdir(cwd):
         raise ValueError(f"working directory {cwd} does not exist")
     genv = guest_env(env)
-    out_sink = _sink(stdout, sys.stdout)
-    err_sink = _sink(stderr, sys.stderr)
 
     exe = cmd[0]
     if "/" in exe:
@@ -660,7 +682,7 @@ def run_guest(
     else:
         found = shutil.which(exe, path=genv.get("PATH", os.defpath))
     if found is None:
-        _write(err_sink, f"otsm-uml: {exe}: command not found\n".encode())
+        _write(_sink(stderr, sys.stderr), f"otsm-uml: {exe}: command not found\n".encode())
         return GuestResult(returncode=EXIT_NOT_FOUND)
 
     kernel_path = check_host(kernel, need_can=bool(channels))
@@ -669,29 +691,11 @@ def run_guest(
     )
     for mod in modules:
         _safe_path(mod, "module")
-    if pin and cpu is None:
-        cpu = pick_cpu()
-    if cpu is not None and cpu not in os.sched_getaffinity(0):
-        raise ValueError(
-            f"--cpu {cpu}: not one of this process's CPUs {sorted(os.sched_getaffinity(0))}"
-        )
-
-    if workdir:
-        base = _safe_path(os.path.abspath(workdir), "work dir")
-    else:
-        base = tempfile.gettempdir()
-        if not _SAFE_PATH.match(base):
-            base = "/tmp"
+    cpu = resolve_cpu(cpu, pin)
+    base = work_base(workdir)
     spec_dir = tempfile.mkdtemp(prefix="otsm-uml-", dir=base)
-    mem_dir: str | None = None
-    proc: subprocess.Popen | None = None
-    pipes: list[int] = []
-    log_fh = None
-    result = GuestResult(returncode=EXIT_GUEST_ERROR, cpu=cpu)
-    t0 = time.monotonic()
     try:
-        mem_dir = _memory_dir(mem, base if workdir else None)
-        token = "OTSM-UML-" + secrets.token_hex(8)
+        token = new_token()
         share_list = guest_shares(
             [
                 spec_dir,
@@ -717,20 +721,80 @@ def run_guest(
                 )
             )
         os.chmod(init, 0o755)
-        shim = _build_shim(spec_dir)
+        return boot(
+            kernel_path,
+            ["rootfstype=hostfs", "rootflags=/", "rw", f"init={init}"],
+            run_dir=spec_dir,
+            token=token,
+            rc_file=os.path.join(spec_dir, "rc"),
+            timeout=timeout,
+            boot_timeout=boot_timeout,
+            mem=mem,
+            cpu=cpu,
+            pin=pin,
+            stdout=stdout,
+            stderr=stderr,
+            keep_log=keep_log,
+            verbose=verbose,
+            kernel_args=kernel_args,
+            mem_base=base if workdir else None,
+            what=f"channels {', '.join(channels) or 'none'}",
+        )
+    finally:
+        with _signals_blocked():
+            shutil.rmtree(spec_dir, ignore_errors=True)
 
+
+def boot(
+    kernel_path: str,
+    guest_args: Sequence[str],
+    *,
+    run_dir: str,
+    token: str,
+    rc_file: str | None = None,
+    timeout: float | None = None,
+    boot_timeout: float = DEFAULT_BOOT_TIMEOUT,
+    mem: str = DEFAULT_MEM,
+    cpu: int | None = None,
+    pin: bool = True,
+    stdout: BinaryIO | int | None = None,
+    stderr: BinaryIO | int | None = None,
+    keep_log: bool = False,
+    verbose: bool = False,
+    kernel_args: Sequence[str] = (),
+    mem_base: str | None = None,
+    what: str = "",
+) -> GuestResult:
+    """Boot UML with *guest_args* (its root and init), forward its consoles, always clean up.
+
+    Shared by every guest kind (hostfs root above, the systemd image in systemd_guest.py). The
+    guest's side of the protocol: on con0 (the kernel console) ``\\n<token> ready`` once the
+    command starts, ``\\n<token> exit=N`` when it ended, ``\\n<token> setup-failed WHY`` when it
+    could not start it; the command's stdout/stderr on /dev/tty1 and /dev/tty2 (``stty -opost``).
+    *run_dir* (the caller's, removed by the caller) holds UML's pid file and sockets; *rc_file*
+    is read when the exit marker was lost. Guest memory goes to *mem_base* or /dev/shm. The
+    XSAVE shim is preloaded, the guest is pinned to *cpu*, and UML with every host process it
+    started is killed on every path (exit, error, timeout, signal).
+    """
+    out_sink = _sink(stdout, sys.stdout)
+    err_sink = _sink(stderr, sys.stderr)
+    mem_dir: str | None = None
+    proc: subprocess.Popen | None = None
+    pipes: list[int] = []
+    log_fh = None
+    result = GuestResult(returncode=EXIT_GUEST_ERROR, cpu=cpu)
+    try:
+        mem_dir = _memory_dir(mem, mem_base)
+        shim = _build_shim(run_dir)
         out_r, out_w = os.pipe()
         err_r, err_w = os.pipe()
         log_r, log_w = os.pipe()
         pipes = [out_r, out_w, err_r, err_w, log_r, log_w]
         args = [
             kernel_path,
-            "rootfstype=hostfs",
-            "rootflags=/",
-            "rw",
+            *guest_args,
             f"mem={mem}",
-            f"init={init}",
-            f"uml_dir={spec_dir}",
+            f"uml_dir={run_dir}",
             "umid=guest",
             "con=null",
             "ssl=null",
@@ -749,7 +813,7 @@ def run_guest(
             if taskset:
                 args = [taskset, "-c", str(cpu), *args]
             else:
-                cpu = None
+                cpu = result.cpu = None
         # UML calls setsid(), so its kernel, helpers and guest processes form their own session
         # and process group (id = UML's pid). A tiny supervisor shell records that pid, turns off
         # core dumps, and, when the runner dies (even by SIGKILL: parent-death signal), kills
@@ -758,18 +822,20 @@ def run_guest(
         setpriv = _which("setpriv")
         if setpriv:
             supervisor = [setpriv, "--pdeathsig", "TERM", *supervisor]
-        uml_env = {"PATH": SYSTEM_PATH, "TMPDIR": mem_dir, "HOME": spec_dir}
+        uml_env = {"PATH": SYSTEM_PATH, "TMPDIR": mem_dir, "HOME": run_dir}
         if shim:
             uml_env["LD_PRELOAD"] = shim
         if keep_log:
-            result.log_path = os.path.join(base, f"otsm-uml-{os.getpid()}-{int(time.time())}.log")
+            log_base = os.path.dirname(run_dir)
+            result.log_path = os.path.join(
+                log_base, f"otsm-uml-{os.getpid()}-{int(time.time())}.log"
+            )
             log_fh = open(result.log_path, "wb")  # noqa: SIM115 - closed in finally
         if verbose:
             where = f"CPU {cpu}" if cpu is not None else "unpinned"
+            detail = f", {what}" if what else ""
             _write(
-                err_sink,
-                f"otsm-uml: booting {kernel_path} ({mem}, {where}, "
-                f"channels {', '.join(channels) or 'none'})\n".encode(),
+                err_sink, f"otsm-uml: booting {kernel_path} ({mem}, {where}{detail})\n".encode()
             )
         t0 = time.monotonic()
         proc = subprocess.Popen(
@@ -779,7 +845,7 @@ def run_guest(
             stderr=log_w,
             pass_fds=(out_w, err_w, log_w),
             env=uml_env,
-            cwd=spec_dir,
+            cwd=run_dir,
             start_new_session=True,
         )
         for fd in (out_w, err_w, log_w):
@@ -819,10 +885,10 @@ def run_guest(
         if re.fullmatch(r"exit=\d+", status):
             result.returncode = int(status[5:])
             return result
-        rc_file = os.path.join(spec_dir, "rc")
-        with contextlib.suppress(OSError, ValueError), open(rc_file) as fh:
-            result.returncode = int(fh.read().strip())
-            return result
+        if rc_file:
+            with contextlib.suppress(OSError, ValueError), open(rc_file) as fh:
+                result.returncode = int(fh.read().strip())
+                return result
         with contextlib.suppress(subprocess.TimeoutExpired):
             proc.wait(timeout=1.0)
         raise GuestError(
@@ -834,16 +900,15 @@ def run_guest(
     finally:
         with _signals_blocked():
             if proc is not None:
-                _kill_guest(proc, spec_dir)
+                _kill_guest(proc, run_dir)
             for fd in pipes:
                 with contextlib.suppress(OSError):
                     os.close(fd)
             if log_fh is not None:
                 log_fh.close()
-            shutil.rmtree(spec_dir, ignore_errors=True)
             if mem_dir:
                 shutil.rmtree(mem_dir, ignore_errors=True)
-            if result.log_path and result.log_path != "":
+            if result.log_path:
                 _write(err_sink, f"otsm-uml: guest log kept in {result.log_path}\n".encode())
 
 
