@@ -295,6 +295,10 @@ def test_exec_lines():
     trace = one(trace_svc, "ExecStart")
     assert "exec " + install_units.DEFAULT_VENV + "/bin/otsm-trace record" in trace
     assert '--out "$$STATE_DIRECTORY/' in trace and "--channel" in trace
+    # Nothing on a fresh system names the python-can interface: the unit must (issue #18).
+    assert '--interface "$$OTSM_INTERFACE"' in trace
+    env = dict(kv.split("=", 1) for v in trace_svc["Environment"] for kv in v.split())
+    assert env["OTSM_INTERFACE"] == "socketcan" and env["OTSM_CHANNEL"] == "vcan0"
     assert one(trace_svc, "StateDirectory") == "otsm-trace"
 
 
@@ -310,7 +314,8 @@ def test_default_scenario_exists():
                             "--interface", "socketcan"]),
     ("plant_emulator.cli", ["--config", "/etc/otsm/plant.yaml", "--scenario", "friction",
                             "--channel", "vcan0"]),
-    ("otsm_tools.trace.cli", ["record", "--channel", "vcan0", "--out", "/x/trace.mcap"]),
+    ("otsm_tools.trace.cli", ["record", "--interface", "socketcan", "--channel", "vcan0",
+                              "--out", "/x/trace.mcap"]),
 ])
 def test_the_clis_accept_the_command_lines_the_units_run(module, argv):
     """Parse the units' ExecStart= arguments with each CLI's real argparse parser."""

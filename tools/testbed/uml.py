@@ -281,6 +281,12 @@ def _memory_dir(mem: str, workdir: str | None = None) -> str:
     raise UmlError(f"no writable, exec-capable temp dir has room for the guest's {mem} memory")
 
 
+def cache_dir() -> str:
+    """Where the guests' build products are kept across runs: ``$XDG_CACHE_HOME/otsm-rt``."""
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "otsm-rt")
+
+
 def _build_shim(workdir: str) -> str | None:
     """Compile the XSAVE ptrace shim (cached by source hash); None when no C compiler."""
     cc = _which("cc") or _which("gcc")
@@ -289,8 +295,7 @@ def _build_shim(workdir: str) -> str | None:
     with open(_XSAVE_SHIM_PATH, encoding="utf-8") as fh:
         source = fh.read()
     digest = hashlib.sha256(source.encode()).hexdigest()[:16]
-    cache_root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    cached = os.path.join(cache_root, "otsm-rt", f"uml-xsave-shim-{digest}.so")
+    cached = os.path.join(cache_dir(), f"uml-xsave-shim-{digest}.so")
     if os.path.isfile(cached):
         return cached
     src = os.path.join(workdir, "xsave_shim.c")
@@ -319,7 +324,7 @@ def _build_shim(workdir: str) -> str | None:
 # ----------------------------------------------------------------------------- guest script
 
 
-def _safe_path(path: str, what: str) -> str:
+def safe_path(path: str, what: str) -> str:
     if not _SAFE_PATH.match(path) or "," in path:
         raise UmlError(
             f"{what} {path!r} contains characters hostfs/the kernel command line cannot "
@@ -351,7 +356,7 @@ def guest_shares(paths: Iterable[str]) -> list[str]:
         if bad and not _under(real, _TMPFS_ROOTS):
             raise UmlError(f"cannot share {raw}: {bad} is the guest's own in the UML guest")
         if _under(real, _TMPFS_ROOTS) and real not in _TMPFS_ROOTS:
-            wanted.add(_safe_path(real, "shared directory"))
+            wanted.add(safe_path(real, "shared directory"))
         elif real in _TMPFS_ROOTS:
             raise UmlError(f"cannot share all of {real}; share a directory below it")
     out: list[str] = []
@@ -593,7 +598,7 @@ class _Terminated(BaseException):
 
 
 @contextlib.contextmanager
-def _signals_blocked():
+def signals_blocked():
     """Keep a second Ctrl-C from interrupting the cleanup half-way."""
     sigs = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
     try:
@@ -624,7 +629,7 @@ def resolve_cpu(cpu: int | None, pin: bool) -> int | None:
 def work_base(workdir: str | None) -> str:
     """Where a run's temp dirs go: *workdir*, else $TMPDIR (or /tmp when it has odd characters)."""
     if workdir:
-        return _safe_path(os.path.abspath(workdir), "work dir")
+        return safe_path(os.path.abspath(workdir), "work dir")
     base = tempfile.gettempdir()
     return base if _SAFE_PATH.match(base) else "/tmp"
 
@@ -690,7 +695,7 @@ def run_guest(
         module_paths(os.path.join(UML_MODULES, kernel_version(kernel_path))) if channels else []
     )
     for mod in modules:
-        _safe_path(mod, "module")
+        safe_path(mod, "module")
     cpu = resolve_cpu(cpu, pin)
     base = work_base(workdir)
     spec_dir = tempfile.mkdtemp(prefix="otsm-uml-", dir=base)
@@ -741,7 +746,7 @@ def run_guest(
             what=f"channels {', '.join(channels) or 'none'}",
         )
     finally:
-        with _signals_blocked():
+        with signals_blocked():
             shutil.rmtree(spec_dir, ignore_errors=True)
 
 
@@ -898,7 +903,7 @@ def boot(
             )
         )
     finally:
-        with _signals_blocked():
+        with signals_blocked():
             if proc is not None:
                 _kill_guest(proc, run_dir)
             for fd in pipes:
