@@ -657,18 +657,14 @@ class Checks:
         return res
 
     def run(self) -> None:
-        self.step("boot", self.boot)
-        self.step("install", self.install)
-        self.step("vcan0", self.vcan)
-        self.step("start", self.start)
-        self.step("frames", self.frames)
-        self.step("watchdog", self.watchdog)
-        self.step("stop", self.stop)
-        self.step("journal", self.journal_lines)
-        self.step("recorder", self.recorder)
-        self.step("hardening", self.hardening)
-        self.step("two_instances", self.two_instances)
-        self.step("rt_group_sched", self.rt_group_sched)
+        for name, fn in (
+            ("boot", self.boot), ("install", self.install), ("vcan0", self.vcan),
+            ("start", self.start), ("frames", self.frames), ("watchdog", self.watchdog),
+            ("stop", self.stop), ("journal", self.journal_lines), ("recorder", self.recorder),
+            ("hardening", self.hardening), ("two_instances", self.two_instances),
+            ("rt_group_sched", self.rt_group_sched),
+        ):
+            self.step(name, fn)
         if self.sniffer is not None:
             self.sniffer.close()
         self.results["finished"] = time.time()

@@ -54,7 +54,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any
 
 from otsm_tools.testbed import uml
 
@@ -86,7 +86,6 @@ DEFAULT_TIMEOUT = 900.0
 DEFAULT_BOOT_TIMEOUT = 240.0
 #: The guest's own bound on the command (the host's --timeout kills UML as the last resort).
 DRIVER_MAX_S = 7200
-APT_PACKAGES = "user-mode-linux debootstrap e2fsprogs zstd"
 HOST_TOOLS = {"debootstrap": "debootstrap", "mkfs.ext4": "e2fsprogs", "zstd": "zstd",
               "chroot": "coreutils"}
 ENV_MIRROR = "OTSM_DEBIAN_MIRROR"
@@ -234,6 +233,10 @@ def build_wheels(checkout: str | os.PathLike, dest: str | os.PathLike,
     py = python or sys.executable
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
+    # setuptools builds in the source tree (build/, *.egg-info): build from a copy instead.
+    src = dest / "src"
+    shutil.copytree(checkout, src, symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis", "out"))
     freeze = subprocess.run([py, "-m", "pip", "freeze", "--exclude-editable"],
                             capture_output=True, text=True, env=_pip_env(), check=False)
     if freeze.returncode != 0:
@@ -243,9 +246,10 @@ def build_wheels(checkout: str | os.PathLike, dest: str | os.PathLike,
                             if re.match(r"^[A-Za-z0-9_.-]+==", line)))
     proc = subprocess.run(
         [py, "-m", "pip", "wheel", "-q", "--wheel-dir", str(dest), "-c", str(pins),
-         str(checkout)],
+         str(src)],
         capture_output=True, text=True, env=_pip_env(), check=False,
     )
+    shutil.rmtree(src, ignore_errors=True)
     if proc.returncode != 0:
         raise ImageError(f"pip wheel {checkout} failed:\n{proc.stderr.strip()[-3000:]}")
     wheels = sorted(dest.glob("*.whl"))
@@ -441,33 +445,31 @@ def run(
     *,
     share: str | None = None,
     checkout: str | None = None,
-    timeout: float | None = DEFAULT_TIMEOUT,
-    boot_timeout: float = DEFAULT_BOOT_TIMEOUT,
-    mem: str = DEFAULT_MEM,
-    cpu: int | None = None,
-    pin: bool = True,
-    stdout: BinaryIO | int | None = None,
-    stderr: BinaryIO | int | None = None,
-    keep_log: bool = False,
-    verbose: bool = False,
     rebuild: bool = False,
     workdir: str | None = None,
-    kernel_args: Sequence[str] = (),
     log: Callable[[str], None] | None = None,
+    **options: Any,
 ) -> SystemdRun:
     """Build wheels, get the image, boot systemd, run *cmd* in *share*, power off, clean up.
 
-    Raises ImageError / uml.UmlError when the guest cannot run the command; a timeout is not an
-    exception (returncode 124). Every temp file (restored image, COW file, wheels) is removed on
-    every path; the share dir is the caller's (a temp one is made and removed when None).
+    *options* are :func:`uml.boot`'s (timeout, boot_timeout, mem, cpu, pin, stdout, stderr,
+    keep_log, verbose, kernel_args), with this guest's defaults for timeout, boot timeout and
+    memory. Raises ImageError / uml.UmlError when the guest cannot run the command; a timeout is
+    not an exception (returncode 124). Every temp file (restored image, COW file, wheels) is
+    removed on every path; the share dir is the caller's (a temp one is made and removed when
+    None).
     """
     if not cmd:
         raise ValueError("no command given")
+    options.setdefault("timeout", DEFAULT_TIMEOUT)
+    options.setdefault("boot_timeout", DEFAULT_BOOT_TIMEOUT)
+    options.setdefault("mem", DEFAULT_MEM)
+    timeout = options["timeout"]
     say = log or (lambda _msg: None)
     checkout = os.path.abspath(checkout or Path(__file__).resolve().parents[2])
     kernel_path = uml.check_host(need_can=True)
     release = uml.kernel_version(kernel_path)
-    cpu = uml.resolve_cpu(cpu, pin)
+    options["cpu"] = uml.resolve_cpu(options.get("cpu"), options.get("pin", True))
     base = uml.work_base(workdir)
     run_dir = tempfile.mkdtemp(prefix="otsm-uml-sd-", dir=base)
     own_share = share is None
@@ -510,25 +512,10 @@ def run(
         if timeout is not None:
             guest_args.append(f"otsm.timeout={max(1, int(timeout) - 30)}")
         t = time.monotonic()
-        res = uml.boot(
-            kernel_path,
-            guest_args,
-            run_dir=run_dir,
-            token=token,
-            rc_file=os.path.join(share_dir, "rc"),
-            timeout=timeout,
-            boot_timeout=boot_timeout,
-            mem=mem,
-            cpu=cpu,
-            pin=pin,
-            stdout=stdout,
-            stderr=stderr,
-            keep_log=keep_log,
-            verbose=verbose,
-            kernel_args=kernel_args,
-            mem_base=base if workdir else None,
-            what="systemd, ext4 image",
-        )
+        res = uml.boot(kernel_path, guest_args, run_dir=run_dir, token=token,
+                       rc_file=os.path.join(share_dir, "rc"),
+                       mem_base=base if workdir else None, what="systemd, ext4 image",
+                       **options)
         out.boot_to_poweroff_s = time.monotonic() - t
         out.guest, out.returncode = res, res.returncode
         return out
