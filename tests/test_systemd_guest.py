@@ -62,7 +62,23 @@ def guest(tmp_path_factory) -> dict[str, Any]:
     tail = "\n".join(res.guest.log_tail[-30:]) if res.guest else ""
     assert res.returncode == 0 and out.is_file(), (
         f"the guest run failed (exit {res.returncode}); console:\n{tail}")
-    return json.loads(out.read_text())
+    results = json.loads(out.read_text())
+    results["_harness"] = {"run_dir": res.run_dir, "share": sorted(p.name for p in share.iterdir()),
+                           "processes": _processes_naming(res.run_dir)}
+    return results
+
+
+def _processes_naming(text: str) -> list[str]:
+    """Live processes whose command line mentions *text* (the guest's UML processes do)."""
+    out = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if text in cmdline:
+            out.append(cmdline[:200])
+    return out
 
 
 def step(guest: dict[str, Any], name: str) -> dict[str, Any]:
@@ -86,6 +102,46 @@ def timespan_us(text: str) -> int:
 
 def events(lines: list[str]) -> list[dict[str, str]]:
     return [olog.parse_fields(line) for line in lines if "event=" in line]
+
+
+# ----------------------------------------------------------------------------- the harness
+
+
+def test_harness_powers_off_and_leaves_nothing_behind(guest):
+    harness = guest["_harness"]
+    assert harness["run_dir"] and not os.path.exists(harness["run_dir"])  # image, COW, UML files
+    assert harness["processes"] == []  # UML and its helpers are gone
+    # The share keeps what the caller put there and the results; the run's files are removed.
+    assert harness["share"] == ["results.json", "systemd_checks.py"]
+    assert guest["rt_group_sched"]["step_s"] >= 0 and guest["finished"] >= guest["started"]
+
+
+def test_debian_mirror_is_read_from_both_apt_source_formats(tmp_path, monkeypatch):
+    monkeypatch.delenv(systemd_guest.ENV_MIRROR, raising=False)
+    deb822 = tmp_path / "debian.sources"
+    deb822.write_text("Types: deb\nURIs: http://mirror.invalid/security\n"
+                      f"Suites: {systemd_guest.SUITE}-security\nComponents: main\n\n"
+                      "Types: deb deb-src\nURIs: http://mirror.invalid/debian\n"
+                      f"Suites: {systemd_guest.SUITE} {systemd_guest.SUITE}-updates\n")
+    assert systemd_guest.debian_mirror([str(deb822)]) == "http://mirror.invalid/debian"
+    one_line = tmp_path / "sources.list"
+    one_line.write_text("# deb http://commented.invalid/debian bookworm main\n"
+                        f"deb [arch=amd64] http://other.invalid/debian {systemd_guest.SUITE} main\n")
+    assert systemd_guest.debian_mirror([str(one_line)]) == "http://other.invalid/debian"
+    with pytest.raises(systemd_guest.ImageError, match="no Debian"):
+        systemd_guest.debian_mirror([str(tmp_path / "missing.list")])
+    monkeypatch.setenv(systemd_guest.ENV_MIRROR, "http://env.invalid/debian")
+    assert systemd_guest.debian_mirror([str(deb822)]) == "http://env.invalid/debian"
+
+
+def test_image_key_follows_packages_kernel_and_wheels(monkeypatch):
+    wheels = [Path("numpy-2.0-cp311.whl"), Path("pyyaml-6.0-cp311.whl")]
+    key = systemd_guest.image_key("6.1.0", wheels)
+    assert key == systemd_guest.image_key("6.1.0", list(reversed(wheels)))
+    assert key != systemd_guest.image_key("6.1.1", wheels)
+    assert key != systemd_guest.image_key("6.1.0", wheels[:1])
+    monkeypatch.setattr(systemd_guest, "PACKAGES", (*systemd_guest.PACKAGES, "strace"))
+    assert key != systemd_guest.image_key("6.1.0", wheels)
 
 
 # ----------------------------------------------------------------------------- boot, install

@@ -148,6 +148,7 @@ class SystemdRun:
 
     returncode: int
     guest: uml.GuestResult | None = None
+    run_dir: str = ""  # the run's temp dir (restored image, COW file, UML's files): gone after
     image: str = ""
     built: bool = False
     wheels_s: float = 0.0
@@ -475,7 +476,7 @@ def run(
     own_share = share is None
     share_dir = tempfile.mkdtemp(prefix="otsm-sd-share-", dir=base) if own_share else share
     share_dir = uml.safe_path(os.path.abspath(share_dir), "share dir")
-    out = SystemdRun(returncode=uml.EXIT_GUEST_ERROR)
+    out = SystemdRun(returncode=uml.EXIT_GUEST_ERROR, run_dir=run_dir)
     wheel_dir = os.path.join(share_dir, ".otsm-wheels")
     try:
         t = time.monotonic()
