@@ -1,4 +1,3 @@
-#!/usr/bin/env python3
 """Run a command in a user-mode-Linux guest that boots systemd as PID 1, with otsm-rt installed.
 
 Why: the shipped units (``systemd/``) are what a target controller runs, and only a real systemd
