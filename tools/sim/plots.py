@@ -10,12 +10,13 @@ from __future__ import annotations
 import math
 import textwrap
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_alpha_phase", "plot_scenario", "plot_sweep"]
+__all__ = ["PANELS", "RunView", "plot_alpha_phase", "plot_scenario", "plot_sweep"]
 
 _COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
 
@@ -80,8 +81,35 @@ def plot_alpha_phase(results: Sequence[Any], laws: Sequence[Any], path: str | Pa
     return _save(fig, path)
 
 
-def _zoom_limits(r: Any) -> tuple[float, float, float, float]:
-    """Limits of the zoom: the last 30 % of the run (the residual limit cycle)."""
+PANELS = ("all", "phase", "time")
+
+
+@dataclass(frozen=True)
+class RunView:
+    """What the paper's figures need of one run, from the simulator or from a trace.
+
+    ``t`` (s) and ``x1``, ``x2`` (the error against the reference) per sample; ``u`` the control
+    and ``xi`` the perturbation held at those samples (NaN where unknown: a trace of a real axis
+    has no ``xi``). A :class:`otsm_tools.sim.engine.SimResult` has these attributes too.
+    """
+
+    t: np.ndarray
+    x1: np.ndarray
+    x2: np.ndarray
+    u: np.ndarray
+    xi: np.ndarray
+    scenario: str
+
+
+def _zoom_limits(r: Any, zoom: float | None = None) -> tuple[float, float, float, float]:
+    """Limits of the zoom: ``|x1| <= zoom`` when given, else the last 30 % of the run (the
+    residual limit cycle); the x2 range is what the run reaches inside that x1 window."""
+    if zoom is not None:
+        a = max(float(zoom), 1e-12)
+        near = np.abs(r.x1) <= a
+        b = float(np.nanmax(np.abs(r.x2[near]))) * 1.2 if np.any(near) else a
+        b = max(b, 1e-12)
+        return -a, a, -b, b
     k0 = min(int(0.7 * len(r.t)), len(r.t) - 2)
     x1 = r.x1[k0:]
     x2 = r.x2[k0:]
@@ -92,30 +120,25 @@ def _zoom_limits(r: Any) -> tuple[float, float, float, float]:
     return -a, a, -b, b
 
 
-def plot_scenario(
-    r: Any, law: Any, path: str | Path, *, settle_index: int | None = None, title: str = ""
-) -> Path:
-    """Figs. 3-5 of the paper for one run: (a) phase portrait with the switching curve and a
-    zoom on the origin, (b) x1, 0.1*x2 and xi over time, (c) the control u."""
-    fig = _figure(7.5, 9.5)
-    gs = fig.add_gridspec(3, 1, height_ratios=(1.25, 1.0, 0.45))
-    ax = fig.add_subplot(gs[0])
+def _phase_panel(fig: Any, spec: Any, r: Any, law: Any, settle_index: int | None, title: str,
+                 zoom: float | None) -> None:
+    ax = fig.add_subplot(spec)
     vmax = float(np.nanmax(np.abs(r.x2))) * 1.15 or 1.0
     _curve(ax, law, vmax, color="0.35", lw=0.9, ls="--", label="switching curve s = 0")
     ax.plot(r.x1, r.x2, color=_COLORS[0], lw=1.3, label="trajectory")
     ax.plot([r.x1[0]], [r.x2[0]], "ko", ms=4)
     ax.set_ylim(-vmax, vmax)
-    ax.set_xlim(*_pad(float(np.nanmin(r.x1)), float(max(np.nanmax(r.x1), 0.0))))
+    ax.set_xlim(*_pad(float(min(np.nanmin(r.x1), 0.0)), float(max(np.nanmax(r.x1), 0.0))))
     ax.axhline(0.0, color="0.6", lw=0.5)
     ax.axvline(0.0, color="0.6", lw=0.5)
     ax.set_xlabel("$x_1$")
     ax.set_ylabel("$x_2$")
-    head = f"(a) phase portrait, scenario {r.scenario!r}"
+    head = f"(a) phase portrait, {r.scenario}"
     ax.set_title("\n".join([head, *textwrap.wrap(title, 90)]) if title else head, fontsize=10)
     ax.grid(True, lw=0.3)
     ax.legend(loc="upper right", fontsize=8)
     # zoom on the origin (lower left: the quadrant the curve does not cross)
-    z1a, z1b, z2a, z2b = _zoom_limits(r)
+    z1a, z1b, z2a, z2b = _zoom_limits(r, zoom)
     ins = ax.inset_axes((0.06, 0.06, 0.38, 0.38))
     k0 = settle_index if settle_index is not None else 0
     k0 = max(0, k0 - 50)
@@ -129,19 +152,25 @@ def plot_scenario(
     ins.ticklabel_format(style="sci", scilimits=(-2, 2))
     ins.xaxis.get_offset_text().set_fontsize(6)
     ins.yaxis.get_offset_text().set_fontsize(6)
-    ins.set_title("zoom on the origin (last 30 % of the run)", fontsize=7, loc="right")
+    what = f"|x1| <= {zoom:g}" if zoom is not None else "last 30 % of the run"
+    ins.set_title(f"zoom on the origin ({what})", fontsize=7, loc="right")
     ins.grid(True, lw=0.2)
 
-    ax2 = fig.add_subplot(gs[1])
+
+def _time_panels(fig: Any, spec_b: Any, spec_c: Any, r: Any, settle_index: int | None,
+                 title: str) -> None:
+    ax2 = fig.add_subplot(spec_b)
     ax2.plot(r.t, r.x1, color=_COLORS[0], lw=1.3, label="$x_1$")
     ax2.plot(r.t, 0.1 * r.x2, color=_COLORS[1], lw=1.0, label=r"$0.1\,x_2$")
-    ax2.plot(r.t, r.xi, color=_COLORS[2], lw=0.9, alpha=0.85, label=r"$\xi$")
+    if np.any(np.isfinite(r.xi)):
+        ax2.plot(r.t, r.xi, color=_COLORS[2], lw=0.9, alpha=0.85, label=r"$\xi$")
     ax2.axhline(0.0, color="0.6", lw=0.5)
     ax2.set_ylabel("state, perturbation")
-    ax2.set_title(r"(b) $x_1$, down-scaled $x_2$ and perturbation $\xi$")
+    head = r"(b) $x_1$, down-scaled $x_2$ and perturbation $\xi$"
+    ax2.set_title(f"{head}\n{title}" if title else head, fontsize=10)
     ax2.legend(loc="lower right", fontsize=8, ncol=3)
     ax2.grid(True, lw=0.3)
-    ax3 = fig.add_subplot(gs[2], sharex=ax2)
+    ax3 = fig.add_subplot(spec_c, sharex=ax2)
     ax3.step(r.t, r.u, where="post", color="0.2", lw=0.6)
     u_max = float(np.nanmax(np.abs(r.u))) or 1.0
     ax3.set_ylim(-1.25 * u_max, 1.25 * u_max)
@@ -155,6 +184,30 @@ def plot_scenario(
             a.axvline(ts, color="0.4", lw=0.8, ls=":")
         ax2.annotate(f"settled {ts:.3f} s", (ts, 0.0), xytext=(4, 8),
                      textcoords="offset points", fontsize=7, color="0.3")
+
+
+def plot_scenario(
+    r: Any, law: Any, path: str | Path, *, settle_index: int | None = None, title: str = "",
+    panels: str = "all", zoom: float | None = None,
+) -> Path:
+    """THE paper figure (Figs. 3-5) of one run, simulated or recorded: (a) phase portrait with
+    the switching curve and a zoom on the origin, (b) x1, 0.1*x2 and xi over time, (c) the
+    control u. ``panels="phase"`` draws (a) alone, ``"time"`` (b) and (c): `otsm-trace plot`
+    writes them as two files, `otsm-sim --plot` as one."""
+    if panels not in PANELS:
+        raise ValueError(f"panels must be one of {', '.join(PANELS)}, got {panels!r}")
+    if panels == "phase":
+        fig = _figure(7.5, 5.2)
+        _phase_panel(fig, fig.add_gridspec(1, 1)[0], r, law, settle_index, title, zoom)
+    elif panels == "time":
+        fig = _figure(7.5, 5.5)
+        gs = fig.add_gridspec(2, 1, height_ratios=(1.0, 0.45))
+        _time_panels(fig, gs[0], gs[1], r, settle_index, title)
+    else:
+        fig = _figure(7.5, 9.5)
+        gs = fig.add_gridspec(3, 1, height_ratios=(1.25, 1.0, 0.45))
+        _phase_panel(fig, gs[0], r, law, settle_index, title, zoom)
+        _time_panels(fig, gs[1], gs[2], r, settle_index, "")
     return _save(fig, path)
 
 

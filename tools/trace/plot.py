@@ -1,4 +1,4 @@
-"""Figures from a trace: report histograms, and the paper's phase portrait and time series.
+"""Figures from a trace: report histograms, and the paper's figure (drawn by otsm_tools.sim.plots).
 
 matplotlib (Agg) is imported inside the functions only: the recorder and the report's text and
 JSON paths never load it.
@@ -218,9 +218,11 @@ def paper_plots(
     progress: bool | None = None,
     warn: Any = None,
 ) -> list[Path]:
-    """Phase portrait (x1, x2) with the switching curve and a zoom near the origin, and the
-    time series x1, 0.1 x2, u, xi (the paper's Fig. 3-5 layout) from a recorded run."""
+    """The paper's figure (:func:`otsm_tools.sim.plots.plot_scenario`, as `otsm-sim --plot`
+    draws it) from a recorded run, in two files: the phase portrait with the switching curve and
+    a zoom near the origin, and the time series x1, 0.1 x2, xi, u."""
     from otsm_rt import laws
+    from otsm_tools.sim import plots
 
     run = load_run(path, node, progress=progress, warn=warn)
     cfg = run["config"] or _default_cfg(run["node"])
@@ -231,93 +233,32 @@ def paper_plots(
         law_cfg = dataclasses.replace(cfg.law, kind="otsm", alpha=alpha)
     law = laws.make_law(law_cfg, cfg.mass, cfg.force_bound)
     x1, x2 = axis_errors(run)
-    t0 = int(run["enc_t"][0])
-    t = (run["enc_t"] - t0) / NS
-
-    plt = _mpl()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    label = law.describe()
     src = "config" if run["config"] is not None else "defaults"
-    title_tail = f"axis{run['node']}, {label}, m = {cfg.mass:g}, U = {cfg.force_bound:g} ({src})"
-
-    # --- phase portrait + zoom
-    fig, (ax, az) = plt.subplots(1, 2, figsize=(11, 4.6), dpi=110)
-    y_lo, y_hi = _lims(np.concatenate([x2, [0.0]]), 0.08)
-    x2c = np.linspace(y_lo, y_hi, 801)
-    curve = law.curve_x1(x2c)
-    ax.plot(x1, x2, color="#204a87", lw=1.0, label="trajectory")
-    ax.plot(curve, x2c, color="#cc0000", lw=1.0, ls="--", label="switching curve s = 0")
-    ax.plot(x1[:1], x2[:1], "o", color="#204a87", ms=4)
-    ax.set_xlim(*_lims(np.concatenate([x1, [0.0]]), 0.08))
-    ax.set_ylim(y_lo, y_hi)
-    ax.set_xlabel("x1 (position error)")
-    ax.set_ylabel("x2 (velocity)")
-    ax.set_title("(a) phase portrait")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    if zoom is None:
-        # where the run ends up (its last 20 %), but never more than a tenth of its extent:
-        # a run that did not converge still gets a real zoom on the origin
-        tail = slice(int(0.8 * x1.size), None)
-        span = float(np.max(np.abs(x1))) if x1.size else 1.0
-        zoom = min(float(np.max(np.abs(x1[tail]))) * 1.5 if x1.size else 1.0, 0.1 * span)
-        zoom = max(zoom, 1e-6)
-    zx = zoom
-    near = (np.abs(x1) <= zx)
-    zv = float(np.max(np.abs(x2[near]))) * 1.2 if np.any(near) else zx
-    zv = max(zv, 1e-9)
-    x2z = np.linspace(-zv, zv, 801)
-    az.plot(x1, x2, color="#204a87", lw=0.8, marker=".", ms=1.5)
-    az.plot(law.curve_x1(x2z), x2z, color="#cc0000", lw=1.0, ls="--")
-    az.set_xlim(-zx, zx)
-    az.set_ylim(-zv, zv)
-    az.set_xlabel("x1")
-    az.set_ylabel("x2")
-    az.set_title("(b) zoom near the origin")
-    az.grid(True, alpha=0.3)
-    az.ticklabel_format(style="sci", scilimits=(-3, 3))
-    fig.suptitle(title_tail, fontsize=9)
-    fig.tight_layout()
-    p1 = out / "phase_portrait.png"
-    fig.savefig(p1)
-    plt.close(fig)
-
-    # --- time series
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), dpi=110, sharex=True)
-    a1.plot(t, x1, color="#204a87", lw=1.0, label="x1")
-    a1.plot(t, 0.1 * x2, color="#4e9a06", lw=1.0, label="0.1 x2")
-    if run["xi"].size:
-        a1.plot((run["dbg_t"] - t0) / NS, run["xi"], color="#ce5c00", lw=0.8, alpha=0.8,
-                label="xi (perturbation)")
-    a1.axhline(0.0, color="k", lw=0.5)
-    a1.set_ylabel("state")
-    a1.legend(loc="best", fontsize=8)
-    a1.grid(True, alpha=0.3)
-    a1.set_title(f"states and perturbation -- {title_tail}", fontsize=9)
-    if run["applied"].size:
-        a2.step((run["dbg_t"] - t0) / NS, run["applied"], where="post", color="#5c3566",
-                lw=0.8, label="u applied (emulator)")
-    if run["force"].size:
-        a2.step((run["cmd_t"] - t0) / NS, run["force"], where="post", color="#729fcf",
-                lw=0.6, alpha=0.7, label="u commanded")
-    if run["xi"].size:
-        a2.plot((run["dbg_t"] - t0) / NS, run["xi"], color="#ce5c00", lw=0.8, alpha=0.8,
-                label="xi")
-    a2.axhline(cfg.force_bound, color="#cc0000", lw=0.5, ls=":")
-    a2.axhline(-cfg.force_bound, color="#cc0000", lw=0.5, ls=":")
-    a2.set_ylabel("force")
-    a2.set_xlabel("time [s]")
-    a2.legend(loc="best", fontsize=8)
-    a2.grid(True, alpha=0.3)
-    fig.tight_layout()
-    p2 = out / "time_series.png"
-    fig.savefig(p2)
-    plt.close(fig)
-    return [p1, p2]
+    title = (f"axis{run['node']}, {law.describe()}, m = {cfg.mass:g}, U = {cfg.force_bound:g} "
+             f"({src})")
+    view = run_view(run, x1, x2, name=f"{Path(path).name}, axis{run['node']}")
+    return [plots.plot_scenario(view, law, out / "phase_portrait.png", panels="phase",
+                                title=title, zoom=zoom),
+            plots.plot_scenario(view, law, out / "time_series.png", panels="time", title=title)]
 
 
-def _lims(v: np.ndarray, margin: float) -> tuple[float, float]:
-    lo, hi = float(np.min(v)), float(np.max(v))
-    span = max(hi - lo, 1e-9)
-    return lo - margin * span, hi + margin * span
+def run_view(run: dict[str, Any], x1: np.ndarray, x2: np.ndarray, name: str) -> Any:
+    """A :func:`load_run` result as the paper figure's :class:`~otsm_tools.sim.plots.RunView`:
+    per Encoder frame, the commanded force and the emulator's xi held from their last frame
+    (xi NaN without EmulatorDebug frames, e.g. on a real axis)."""
+    from otsm_tools.sim import plots
+
+    enc_t = np.asarray(run["enc_t"], dtype=np.int64)
+    t0 = int(enc_t[0])
+
+    def held(t_ns: np.ndarray, values: np.ndarray, before: float) -> np.ndarray:
+        if not len(values):
+            return np.full(enc_t.shape, np.nan)
+        i = np.searchsorted(np.asarray(t_ns, dtype=np.int64), enc_t, side="right") - 1
+        return np.where(i >= 0, np.asarray(values, dtype=float)[np.maximum(i, 0)], before)
+
+    return plots.RunView(t=(enc_t - t0) / NS, x1=x1, x2=x2,
+                         u=held(run["cmd_t"], run["force"], 0.0),
+                         xi=held(run["dbg_t"], run["xi"], np.nan), scenario=name)
