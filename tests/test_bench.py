@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from support.guest import GUEST_TOL
 
 from otsm_rt.config import load_scenario
 from otsm_rt.log import format_fields
@@ -733,11 +734,7 @@ def test_sigterm_stops_a_virtual_run_in_order(tmp_path: Path) -> None:
 # and not the controller, so the strict 3-period feedback timeout latches FEEDBACK_TIMEOUT. Here
 # the point is the bench and its report, not the watchdog (tests/test_integration_vcan.py
 # tests that), so both timeouts are raised explicitly -- the bench's own --set path.
-# The same stalls hold the last command for up to ~55 ms: the axis then runs off by up to
-# (U + Fc)/m * tau^2 / 2 = 15 * 0.055^2 / 2 = 0.023, out of the default 1e-2 band, and the bench
-# rightly calls such a run "not settled" (it left the band). These tests are about the bench,
-# not about the guest's timing, so they judge settling with a band the guest can hold.
-GUEST_TOL = ("--tol", "0.05")
+# The same stalls push the axis out of the default band (support/guest.py).
 CALM = ("--set", "controller.watchdog.feedback_timeout_periods=100",
         "--set", "plant.command_timeout_periods=100", *GUEST_TOL)
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 from integration_helpers import CHANNEL, READY_TIMEOUT_S, RT_FLAGS, scenario
+from support.guest import GUEST_TOL
 
 from otsm_rt.config import load_scenario
 from otsm_tools.bench.cli import build_parser as bench_parser
@@ -30,7 +31,7 @@ DURATION_S = 3.0
 def test_bench_velocity_setpoint_settles_like_the_simulator(tmp_path: Path, capsys) -> None:
     args = bench_parser().parse_args([
         "--scenario", "none", "--set", RAMP, "--channel", CHANNEL, "--duration", str(DURATION_S),
-        "--json", "--no-plot", *RT_FLAGS, "--ready-timeout", str(READY_TIMEOUT_S)])
+        "--json", "--no-plot", *RT_FLAGS, "--ready-timeout", str(READY_TIMEOUT_S), *GUEST_TOL])
     scn = scenario("none", RAMP)
     run = run_processes(args, scn, tmp_path)
     report = build_report(args, scn, tmp_path, run, "socketcan", WHERE)
