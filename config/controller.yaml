@@ -65,17 +65,80 @@ limits:
 period_us: 1000
 
 watchdog:
-  # FEEDBACK_TIMEOUT fault when no valid ENCODER frame arrived for this many periods (>= 1).
-  feedback_timeout_periods: 3.0
-  # REJECT_RATE fault once reject_max of the last reject_window received frames were rejected
-  # (bad CRC, repeated/skipped alive counter, wrong DLC, non-finite value...).
-  # Integers, 1 <= reject_max <= reject_window.
+  # How the controller judges its feedback and its links, and what it does when it gives up.
+  # Every frame is judged by its kernel receive timestamp (its arrival), not by when the loop
+  # took it out of the socket. Budgets at the default 1 kHz:
+  #
+  #   fault              detected when                                 within        latched
+  #   FEEDBACK_TIMEOUT   no valid Encoder frame arrived for             10 ms         yes
+  #                      feedback_timeout_periods, or lost_max of the
+  #                      last reject_window frames missing (E2E NODATA)
+  #   FEEDBACK_STALE     stale_max newest frames in a row older than    3 frames      yes
+  #                      max_feedback_age_periods, or the drive refused
+  #                      our commands as stale stale_max frames in a row
+  #   REJECT_RATE        reject_max of the last reject_window frames    20 frames     yes
+  #                      of a stream bad (E2E INVALID): Encoder, or
+  #                      Setpoint/Control (the host stream)
+  #   BUS_ERROR          CAN controller error-passive (bus_error_fault) 1 error frame yes
+  #   BUS_OFF            bus-off, or sends/receives failing             1 frame       yes
+  #   LIMIT              a valid frame outside limits:                  1 frame       yes
+  #   INTERNAL           an exception in a handler, a NaN from the law  at once       yes
+  #
+  # Every fault latches: FAULT holds the safe state until a CLEAR_FAULT, refused while its
+  # cause persists (limit, bus-off, a link still INVALID/NODATA). Not faults -- counted, logged
+  # at most once a second, published in ControllerHealth and the stats line, and gone by
+  # themselves: a single stale frame (not answered), superseded frames (a newer one was
+  # queued), loop overruns, CAN error-warning, protocol/stuff/form/ACK errors, lost arbitration,
+  # and a link that is VALID again (the E2E state recovers on its own, with hysteresis at half
+  # the thresholds). Whatever the controller does, the drive's own command timeout
+  # (plant.yaml: command_timeout_periods, 3 ms) takes the force to zero on a dead link.
+  #
+  # FEEDBACK_TIMEOUT when no valid ENCODER frame arrived for this many periods (>= 1). 10: with
+  # 10 % of the frames lost at random a gap of 9 lost frames in a row comes once in ~13 days
+  # at 1 kHz (3 periods -- two lost frames plus jitter -- tripped about every 0.1 s).
+  feedback_timeout_periods: 10.0
+  # Oldest feedback (periods since its arrival, > 0) a command may be computed from. The answer
+  # to sample k must reach the drive before its tick k+1 to act without an extra sample of
+  # delay; the drive refuses answers older than its stale_command_periods (3) on arrival. 2
+  # leaves one period for the bus and the drive: the loop's own budget is 2 ms, 8x the target's
+  # worst reaction latency (<= 250 us). An older newest frame is counted "stale", not answered
+  # (the drive holds the previous command, its timeout bounds that), and stale_max of them in
+  # a row are FEEDBACK_STALE with the safe command at once.
+  max_feedback_age_periods: 2.0
+  # Stale frames in a row (integer >= 1) that fault FEEDBACK_STALE; also the number of Encoder
+  # frames in a row, while ACTIVE, whose drive status says it refused our commands as stale.
+  stale_max: 3
+  # E2E link supervision (AUTOSAR E2E profile-2 state machine, otsm_rt/supervision.py) over
+  # the last reject_window frames of each stream (the Encoder stream; the Setpoint/Control
+  # stream). Bad data (CRC, repeated counter, DLC, out of range, non-finite) counts as an
+  # error; missing data (a counter gap, a counter jump beyond max_delta) as missing, separately.
+  #   errors  >= reject_max -> INVALID -> REJECT_RATE   (20 of 100: at 5 % random CRC errors
+  #                                         the window reaches 20 once in ~15 h at 1 kHz)
+  #   missing >= lost_max   -> NODATA  -> FEEDBACK_TIMEOUT (35 of 100: at 10 % random drops
+  #                                         practically never; a link losing half its frames
+  #                                         trips within ~70 frames). 0 or > reject_window: off.
+  # A node babbling bad frames of our ids takes the axis safe after reject_max of them (20 ms
+  # at 1 kHz, less at a higher rate); a dead link after feedback_timeout_periods.
+  # Integers, 1 <= reject_max <= reject_window, lost_max >= 0.
   reject_window: 100
-  reject_max: 10
-  # CONTROLLER_STATUS frame rate in Hz (> 0, at most the loop rate 1e6/period_us).
+  reject_max: 20
+  lost_max: 35
+  # CONTROLLER_STATUS (+ CONTROLLER_REJECTS, CONTROLLER_HEALTH) frame rate in Hz (> 0, at most
+  # the loop rate 1e6/period_us).
   status_rate_hz: 20.0
-  # true: a CAN bus error (error frame, error-passive, bus-off) is a fault -> safe state.
+  # true: the CAN controller going error-passive (its error counter past 127: it can still
+  # send, but the bus is in bad shape) is the BUS_ERROR fault. false: counted and logged only.
+  # Bus-off is always the BUS_OFF fault. Error-warning and protocol errors are only counted,
+  # by reason (stats line bus_errors=...): CAN recovers from them by itself.
   bus_error_fault: true
+  # What "safe" means while the feedback is still valid -- DISABLE, LIMIT, BUS_ERROR, a
+  # REJECT_RATE of the host stream (like moteus' timeout modes):
+  #   zero   u = 0 at once (the axis coasts; friction stops it)
+  #   brake  u = -force_bound*sign(velocity) until standstill (|v| <= force_bound/mass *
+  #          period: one more period of full force would reverse it), then u = 0
+  # Feedback loss or doubt (FEEDBACK_TIMEOUT, FEEDBACK_STALE, REJECT_RATE of the Encoder
+  # stream, BUS_OFF, INTERNAL) is always u = 0: braking needs a velocity to trust.
+  safe_state: zero
 
 bus:
   # python-can interface and channel. Precedence: command line > environment variables

@@ -89,8 +89,24 @@ period_us: 1000
 seed: 0
 
 # COMMAND_TIMEOUT (the emulator applies zero force) when no valid FORCE_COMMAND arrived for this
-# many ticks (>= 1).
+# many ticks (>= 1). Like ODrive's watchdog, the drive then stays disarmed (u = 0, the
+# COMMAND_TIMEOUT bit set) until it has seen arm_commands fresh, in-sequence commands in a row.
 command_timeout_periods: 3.0
+
+# Commands in a row (integer >= 1) that re-arm the drive after a timeout (and at start): each
+# valid, fresh (see below), with the alive counter of the one before + 1. So after a stall
+# of the controller the drive waits for a steady stream again instead of acting on the first
+# frame that gets through. 3 costs 3 periods of zero force after each timeout.
+arm_commands: 3
+
+# A FORCE_COMMAND whose Answers counter names an Encoder frame sent more than this many ticks
+# before the tick it would act on (>= 1; 1 = the answer to the last frame) is refused and
+# counted (stats: stale_commands), and the next Encoder frame carries the STALE_COMMANDS status
+# bit. The controller answers within 2 periods (max_feedback_age_periods), so 3 refuses only
+# answers that took a detour: a burst after a stall, a slow gateway. The age is known here
+# only, where the sample was taken: a frame delayed before the controller's receive stamp
+# (faults.delay_periods) looks fresh there.
+stale_command_periods: 3.0
 
 # EMULATOR_STATUS frame rate in Hz (> 0, at most the tick rate 1e6/period_us).
 status_rate_hz: 20.0

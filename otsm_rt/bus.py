@@ -27,6 +27,8 @@ __all__ = [
     "CAN_ERR_CRTL_ACTIVE",
     "CAN_ERR_RESTARTED",
     "ENV_CHANNEL",
+    "ERROR_REASONS",
+    "error_reasons",
     "ENV_INTERFACE",
     "axis_filters",
     "describe",
@@ -40,11 +42,60 @@ ENV_CHANNEL = "CAN_CHANNEL"
 
 # Error-frame class bits (linux/can/error.h). python-can puts them in ``arbitration_id``.
 CAN_ERR_TX_TIMEOUT = 0x001
+CAN_ERR_LOSTARB = 0x002
 CAN_ERR_CRTL = 0x004
+CAN_ERR_PROT = 0x008
+CAN_ERR_TRX = 0x010
+CAN_ERR_ACK = 0x020
 CAN_ERR_BUSOFF = 0x040
+CAN_ERR_BUSERROR = 0x080
 CAN_ERR_RESTARTED = 0x100
-# data[1] of a CAN_ERR_CRTL frame: 0x40 = "recovered to error-active" (a recovery notice).
+# data[1] of a CAN_ERR_CRTL frame: controller status. 0x40 = "recovered to error-active".
+CAN_ERR_CRTL_RX_OVERFLOW = 0x01
+CAN_ERR_CRTL_TX_OVERFLOW = 0x02
+CAN_ERR_CRTL_WARNING = 0x04 | 0x08     # RX / TX error counter reached the warning level (96)
+CAN_ERR_CRTL_PASSIVE = 0x10 | 0x20     # RX / TX error counter reached error-passive (128)
 CAN_ERR_CRTL_ACTIVE = 0x40
+
+#: What an error frame can report, in the order :func:`error_reasons` lists them. Counted by
+#: the controller per reason; only ``error_passive`` (with ``watchdog.bus_error_fault``) and
+#: ``bus_off`` are faults: the others are transients CAN recovers from by itself (a stuff or
+#: form error, a missing ACK, a warning level, a lost arbitration are retried in hardware).
+ERROR_REASONS = ("tx_timeout", "lost_arbitration", "rx_overflow", "tx_overflow",
+                 "error_warning", "error_passive", "error_active", "protocol", "transceiver",
+                 "ack", "bus_off", "bus_error", "restarted")  # the order of _ERROR_TABLE
+
+
+#: (error class bit, data[1] controller-status mask or 0 for the class alone, reason).
+_ERROR_TABLE = (
+    (CAN_ERR_TX_TIMEOUT, 0, "tx_timeout"),
+    (CAN_ERR_LOSTARB, 0, "lost_arbitration"),
+    (CAN_ERR_CRTL, CAN_ERR_CRTL_RX_OVERFLOW, "rx_overflow"),
+    (CAN_ERR_CRTL, CAN_ERR_CRTL_TX_OVERFLOW, "tx_overflow"),
+    (CAN_ERR_CRTL, CAN_ERR_CRTL_WARNING, "error_warning"),
+    (CAN_ERR_CRTL, CAN_ERR_CRTL_PASSIVE, "error_passive"),
+    (CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE, "error_active"),
+    (CAN_ERR_PROT, 0, "protocol"),
+    (CAN_ERR_TRX, 0, "transceiver"),
+    (CAN_ERR_ACK, 0, "ack"),
+    (CAN_ERR_BUSOFF, 0, "bus_off"),
+    (CAN_ERR_BUSERROR, 0, "bus_error"),
+    (CAN_ERR_RESTARTED, 0, "restarted"),
+)
+
+
+def error_reasons(msg: can.Message) -> list[str]:
+    """The reasons (names from :data:`ERROR_REASONS`) one SocketCAN error frame reports.
+
+    ``bus_error`` is CAN_ERR_BUSERROR, the generic "a bus error was seen" class that drivers
+    with berr-reporting send along with the protocol details. Pure: testable without a bus.
+    """
+    cls = msg.arbitration_id
+    data = bytes(msg.data)
+    ctrl = data[1] if len(data) > 1 else 0
+    return [name for bit, mask, name in _ERROR_TABLE
+            if cls & bit and (not mask or ctrl & mask)]
+
 
 _SOCKETCAN_HINT = (
     "run inside a CAN-capable kernel: `otsm-vcan up` on a normal Linux host, "

@@ -81,6 +81,12 @@ class ControllerDaemon(Daemon):
                                                st["rejected_by_reason"].items()) or "none",
                    lost_frames=st["lost_frames"], error_frames=st["error_frames"],
                    send_failures=st["send_failures"], faults=st["faults"],
+                   superseded=st["superseded"], stale=st["stale"],
+                   stale_by_drive=st["stale_by_drive"], overruns=st["overruns"],
+                   overrun_max_ms=st["overrun_max_ms"], feedback_link=st["feedback_link"],
+                   host_link=st["host_link"],
+                   bus_errors=",".join(f"{k}:{v}" for k, v in st["bus_errors"].items())
+                   or "none",
                    latency_p50_us=_r(lat["p50"]), latency_p99_us=_r(lat["p99"]),
                    latency_p999_us=_r(lat["p999"]), latency_max_us=_r(lat["max_all"]),
                    **usage)

@@ -16,20 +16,23 @@ Ids and framing
 Layouts (bit ranges, after CRC 0-7 and counter 8-11)
     Control           12-15 reserved | 16-23 command (ControlCmd) | 24-31 target (Target 1..3)
                       | 32-63 reserved
-    Encoder           12-15 status | 16-43 position int28 x 1e-6 | 44-63 velocity int20 x 1e-4
+    Encoder           12-15 status (DriveStatus) | 16-43 position int28 x 1e-6 | 44-63 velocity int20 x 1e-4
     ForceCommand      12-15 answers (the Encoder counter answered) | 16-47 force float32
                       | 48 safe | 49 fault | 50-63 reserved
     Setpoint          12-15 reserved | 16-43 position int28 x 1e-6 | 44-63 velocity int20 x 1e-4
-    ControllerStatus  12-15 state (State) | 16-23 faults (Fault bits, bit 7 reserved)
+    ControllerStatus  12-15 state (State) | 16-23 faults (Fault bits)
                       | 24-30 regime (0..127) | 31 safe | 32-47 rejected_total uint16 (saturating)
                       | 48-63 latency_us uint16 (saturating)
     ControllerRejects 12-15 reserved | 16-23 reason (Reject) | 24-31 reserved
                       | 32-63 count uint32 (saturating)
-    EmulatorStatus    12-15 state (EmuState) | 16-23 flags (EmuFlag, bits 3-7 reserved)
+    EmulatorStatus    12-15 state (EmuState) | 16-23 flags (EmuFlag, bits 4-7 reserved)
                       | 24-47 missed_periods uint24 (sat.) | 48-63 lateness_max_us uint16 (sat.)
     EmulatorDebug     12-31 applied_force int20 x 1e-3 | 32-63 xi float32
     EmulatorFaults    12-15 reserved | 16-23 kind (FaultKind) | 24-31 reserved
                       | 32-63 count uint32 (saturating)
+    ControllerHealth  12-13 feedback link (LinkState) | 14-15 host link (LinkState)
+                      | 16-31 overruns uint16 | 32-47 stale uint16 | 48-63 superseded uint16
+                      (all three saturating)
 
 Resolution (units: SI for a linear axis, m, m/s, N; a rotary axis reads rad, rad/s, N m)
     position 1e-6 over +-134.2: 10x finer than the smallest |x1| of the reference examples
@@ -70,9 +73,11 @@ __all__ = [
     "AliveCounter",
     "Control",
     "ControlCmd",
+    "ControllerHealth",
     "ControllerRejects",
     "ControllerStatus",
     "DecodeError",
+    "DriveStatus",
     "EmuFlag",
     "EmuState",
     "EmulatorDebug",
@@ -83,6 +88,7 @@ __all__ = [
     "Fault",
     "FaultKind",
     "ForceCommand",
+    "LinkState",
     "Frame",
     "FRAME_TYPES",
     "MESSAGE_NAMES",
@@ -116,6 +122,7 @@ class MsgType(IntEnum):
     EMULATOR_STATUS = 0x0A
     EMULATOR_DEBUG = 0x0B
     EMULATOR_FAULTS = 0x0C
+    CONTROLLER_HEALTH = 0x0D
 
 
 class State(IntEnum):
@@ -136,6 +143,7 @@ class Fault(IntFlag):
     LIMIT = 16
     INTERNAL = 32
     STOP = 64
+    FEEDBACK_STALE = 128
 
 
 class EmuState(IntEnum):
@@ -152,6 +160,32 @@ class EmuFlag(IntFlag):
     COMMAND_TIMEOUT = 1
     IGNORING_COMMANDS = 2
     SILENT = 4
+    STALE_COMMANDS = 8
+
+
+class DriveStatus(IntFlag):
+    """Encoder.status, the drive's 4-bit status nibble (0 = OK).
+
+    Bits 0-1 are the EmuFlag bits of the same name. Bit 2: a command received since the last
+    frame was refused because it answered an Encoder frame more than the drive's bound old (the
+    loop's round trip is too slow: only the drive can see that, it knows when the answered
+    sample was taken). Bit 3: the measurement was clipped to the frame's range. (EmuFlag.SILENT
+    has no bit here: a silent drive sends no Encoder frame to carry it.)
+    """
+
+    COMMAND_TIMEOUT = 1
+    IGNORING_COMMANDS = 2
+    STALE_COMMANDS = 4
+    CLIPPED = 8
+
+
+class LinkState(IntEnum):
+    """E2E supervision state of one received stream (ControllerHealth; otsm_rt.supervision)."""
+
+    INIT = 0
+    VALID = 1
+    NODATA = 2
+    INVALID = 3
 
 
 class ControlCmd(IntEnum):
@@ -293,6 +327,19 @@ class ControllerRejects:
 
 
 @dataclass(slots=True)
+class ControllerHealth:
+    """Controller -> host, at the status rate: link supervision and self-monitoring counters."""
+
+    msg_type: ClassVar[MsgType] = MsgType.CONTROLLER_HEALTH
+    feedback_link: int  # LinkState of the Encoder stream
+    host_link: int  # LinkState of the Setpoint/Control stream
+    overruns: int  # loop stalls longer than the feedback timeout; saturates at 65535
+    stale: int  # newest Encoder frames too old to act on; saturates at 65535
+    superseded: int  # Encoder frames not answered because a newer one was queued; saturates
+    counter: int = 0
+
+
+@dataclass(slots=True)
 class EmulatorStatus:
     """Emulator -> host, at the status rate."""
 
@@ -334,6 +381,7 @@ Frame = (
     | EmulatorStatus
     | EmulatorDebug
     | EmulatorFaults
+    | ControllerHealth
 )
 
 FRAME_TYPES: dict[MsgType, type] = {
@@ -346,6 +394,7 @@ FRAME_TYPES: dict[MsgType, type] = {
     MsgType.EMULATOR_STATUS: EmulatorStatus,
     MsgType.EMULATOR_DEBUG: EmulatorDebug,
     MsgType.EMULATOR_FAULTS: EmulatorFaults,
+    MsgType.CONTROLLER_HEALTH: ControllerHealth,
 }
 
 # DBC message names (config/otsm.dbc), also used in error messages.
@@ -387,6 +436,14 @@ SIGNAL_NAMES: dict[type, dict[str, str]] = {
     },
     EmulatorDebug: {"xi": "Xi", "applied_force": "AppliedForce", "counter": "AliveCounter"},
     EmulatorFaults: {"kind": "Kind", "count": "Count", "counter": "AliveCounter"},
+    ControllerHealth: {
+        "feedback_link": "FeedbackLink",
+        "host_link": "HostLink",
+        "overruns": "Overruns",
+        "stale": "Stale",
+        "superseded": "Superseded",
+        "counter": "AliveCounter",
+    },
 }
 
 
@@ -528,8 +585,9 @@ _CMD_VALUES = frozenset(int(v) for v in ControlCmd)
 _TARGET_VALUES = frozenset((1, 2, 3))
 _REJECT_VALUES = frozenset(int(v) for v in Reject)
 _FAULTKIND_VALUES = frozenset(int(v) for v in FaultKind)
-_FAULT_MASK = 0x7F
-_EMUFLAG_MASK = 0x07
+_LINK_VALUES = frozenset(int(v) for v in LinkState)
+_FAULT_MASK = 0xFF
+_EMUFLAG_MASK = 0x0F
 
 
 # Each _enc_* returns the 64-bit word with byte 0 (CRC) still 0.
@@ -632,6 +690,16 @@ def _enc_efaults(f: EmulatorFaults) -> int:
     return (c << 8) | (kind << 16) | (n << 32)
 
 
+def _enc_health(f: ControllerHealth) -> int:
+    c = _nibble(f, "counter", f.counter)
+    fb = _member(f, "feedback_link", f.feedback_link, _LINK_VALUES, LinkState)
+    host = _member(f, "host_link", f.host_link, _LINK_VALUES, LinkState)
+    ov = _saturate(f, "overruns", f.overruns, U16_MAX)
+    st = _saturate(f, "stale", f.stale, U16_MAX)
+    sup = _saturate(f, "superseded", f.superseded, U16_MAX)
+    return (c << 8) | (fb << 12) | (host << 14) | (ov << 16) | (st << 32) | (sup << 48)
+
+
 _ENCODERS: dict[type, tuple[int, Callable[[Any], int]]] = {
     Control: (MsgType.CONTROL, _enc_control),
     Encoder: (MsgType.ENCODER, _enc_encoder),
@@ -642,6 +710,7 @@ _ENCODERS: dict[type, tuple[int, Callable[[Any], int]]] = {
     EmulatorStatus: (MsgType.EMULATOR_STATUS, _enc_estatus),
     EmulatorDebug: (MsgType.EMULATOR_DEBUG, _enc_debug),
     EmulatorFaults: (MsgType.EMULATOR_FAULTS, _enc_efaults),
+    ControllerHealth: (MsgType.CONTROLLER_HEALTH, _enc_health),
 }
 
 # Data ids per (arbitration id, counter), flat: _DIDS[aid << 4 | counter]; only defined types.
@@ -697,6 +766,7 @@ _CMD_BY_VALUE: dict[int, ControlCmd] = {int(v): v for v in ControlCmd}
 _TARGET_BY_VALUE: dict[int, Target] = {1: Target.CONTROLLER, 2: Target.EMULATOR, 3: Target.ALL}
 _REJECT_BY_VALUE: dict[int, Reject] = {int(v): v for v in Reject}
 _FAULTKIND_BY_VALUE: dict[int, FaultKind] = {int(v): v for v in FaultKind}
+_LINK_BY_VALUE: tuple[LinkState, ...] = tuple(LinkState(v) for v in range(4))
 _FAULTS: tuple[Fault, ...] = tuple(Fault(v) for v in range(_FAULT_MASK + 1))
 _EMUFLAGS: tuple[EmuFlag, ...] = tuple(EmuFlag(v) for v in range(_EMUFLAG_MASK + 1))
 
@@ -757,9 +827,7 @@ def _dec_cstatus(w: int, data: Any, aid: int) -> ControllerStatus:
     st = _STATE_BY_VALUE.get((w >> 12) & 0x0F)
     if st is None:
         raise _reject(Reject.OUT_OF_RANGE, aid, f"state {(w >> 12) & 0x0F} is not a State")
-    faults = (w >> 16) & 0xFF
-    if faults & ~_FAULT_MASK:
-        raise _reject(Reject.OUT_OF_RANGE, aid, f"faults 0x{faults:02X} has undefined bits")
+    faults = (w >> 16) & _FAULT_MASK  # every bit of the byte is a Fault
     return ControllerStatus(
         st,
         _FAULTS[faults],
@@ -807,6 +875,17 @@ def _dec_efaults(w: int, data: Any, aid: int) -> EmulatorFaults:
     return EmulatorFaults(kind, w >> 32, (w >> 8) & 0x0F)
 
 
+def _dec_health(w: int, data: Any, aid: int) -> ControllerHealth:
+    return ControllerHealth(
+        _LINK_BY_VALUE[(w >> 12) & 3],
+        _LINK_BY_VALUE[(w >> 14) & 3],
+        (w >> 16) & 0xFFFF,
+        (w >> 32) & 0xFFFF,
+        w >> 48,
+        (w >> 8) & 0x0F,
+    )
+
+
 _DECODERS_BY_TYPE: dict[MsgType, Callable[[int, Any, int], Any]] = {
     MsgType.CONTROL: _dec_control,
     MsgType.ENCODER: _dec_encoder,
@@ -817,6 +896,7 @@ _DECODERS_BY_TYPE: dict[MsgType, Callable[[int, Any, int], Any]] = {
     MsgType.EMULATOR_STATUS: _dec_estatus,
     MsgType.EMULATOR_DEBUG: _dec_debug,
     MsgType.EMULATOR_FAULTS: _dec_efaults,
+    MsgType.CONTROLLER_HEALTH: _dec_health,
 }
 # Indexed by the 5-bit type field; None = undefined type.
 _DECODERS: tuple[Callable[[int, Any, int], Any] | None, ...] = tuple(

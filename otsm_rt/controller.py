@@ -2,12 +2,41 @@
 
 Two halves, moteus/python-can style:
 
-* :class:`ControllerCore` -- the whole state machine, **I/O-free**. ``on_message(msg, now)`` and
-  ``on_timer(now)`` return the frames to send; ``next_deadline()`` says when the timer is due.
-  Time is injected (monotonic seconds), so tests drive it deterministically frame by frame.
+* :class:`ControllerCore` -- the whole state machine, **I/O-free**. ``on_frames(batch, now)``
+  (``on_message(msg, now)`` for one frame) and ``on_timer(now)`` return the frames to send;
+  ``next_deadline()`` says when the timer is due. Time is injected (monotonic seconds), so tests
+  drive it deterministically frame by frame.
 * :func:`run` -- the real-time loop, the only place with I/O: block in ``bus.recv`` until the next
-  deadline, feed the core, hand what it returns to the socket at once, ping the systemd watchdog
-  from the loop itself (a stalled loop stops the pings), survive bus errors.
+  deadline, drain what is queued, feed the core, hand what it returns to the socket at once, ping
+  the systemd watchdog from the loop itself (a stalled loop stops the pings), survive bus errors.
+
+Time-aware safety (issue 12). Every frame is judged by its *arrival* time -- the kernel's receive
+timestamp put on the loop's monotonic clock -- not by when the loop took it out of the socket:
+
+* **freshness**: the feedback watchdog runs on the arrival of the newest valid Encoder frame; a
+  command is never computed from a frame older than ``watchdog.max_feedback_age_periods`` (such
+  a frame is counted ``stale`` and not answered; ``stale_max`` in a row are FEEDBACK_STALE);
+* **drain to newest**: one wake-up takes everything queued; Control/Setpoint frames apply in
+  order, only the newest valid Encoder frame is answered, the older ones count as ``superseded``
+  (each is still validated, supervised and limit-checked). A stalled loop resumes with one fresh
+  answer, not a burst of stale ones;
+* **link supervision** (:mod:`otsm_rt.supervision`): the Encoder stream and the host stream each
+  have an AUTOSAR-E2E-style window; INVALID (too much bad data) is REJECT_RATE, NODATA (too
+  many frames missing) is FEEDBACK_TIMEOUT;
+* **self-monitoring**: a loop that was away longer than the feedback timeout (the oldest frame of
+  a batch, or a timed wake-up, that late) counts an ``overrun``;
+* the drive reports (DriveStatus.STALE_COMMANDS) when it refused our commands as answering too
+  old a sample -- the round trip only the drive can time; ``stale_max`` such frames in a row while
+  ACTIVE are FEEDBACK_STALE too.
+
+The clock: python-can's SocketCAN ``msg.timestamp`` is SO_TIMESTAMP, wall clock (the
+``time.time()`` domain; the virtual bus stamps ``time.time()`` at send too), while the loop runs on
+``time.monotonic()``. :func:`run` samples ``offset = wall() - clock()`` once per wake-up and sets
+:attr:`ControllerCore.clock_offset`; ``arrival = msg.timestamp - offset``. A frame without a
+timestamp (0.0) arrives "now"; an arrival after ``now`` (a wall-clock step backwards between the
+stamp and the sample) is taken as ``now``; a step forwards makes frames look older (stale: the
+safe side). A receiver that reads SO_TIMESTAMPNS itself feeds ``on_frames`` with
+``(arrival, msg)`` pairs on the loop's clock directly.
 
 The ``otsm-controller`` process around them (command line, configuration, real time, signals)
 is :mod:`otsm_rt.cli`.
@@ -18,7 +47,11 @@ Lifecycle (CiA 402 / ros2_control style)::
     READY/ACTIVE --fault--> FAULT --CLEAR_FAULT--> READY (INIT while feedback is stale)
     ACTIVE --DISABLE--> READY;  any --STOP / SIGTERM--> safe command, STOPPED, exit 0
 
-Outside ACTIVE every command is u = 0 with the safe flag. In ACTIVE u is the law's output on the
+Outside ACTIVE every command has the safe flag and u = 0 -- or, with ``watchdog.safe_state:
+brake`` after a stop whose feedback is still valid (DISABLE, LIMIT, BUS_ERROR, REJECT_RATE of
+the host stream), u = -U sign(v) until standstill (|v| <= U/m * period, one period of full
+deceleration), then 0. Feedback loss or doubt (FEEDBACK_TIMEOUT, FEEDBACK_STALE, REJECT_RATE of
+the Encoder stream, BUS_OFF, INTERNAL) is always u = 0. In ACTIVE u is the law's output on the
 set-point-shifted state, clamped to [-U, U], never NaN. A rejected frame is counted and never
 changes the output (no command answers it).
 """
@@ -36,15 +69,9 @@ import can
 
 from otsm_rt import codec, laws, validate
 from otsm_rt import log as olog
-from otsm_rt.bus import (
-    CAN_ERR_BUSOFF,
-    CAN_ERR_CRTL,
-    CAN_ERR_CRTL_ACTIVE,
-    CAN_ERR_RESTARTED,
-    describe,
-    send_final,
-)
-from otsm_rt.codec import ControlCmd, Fault, MsgType, Reject, State, Target
+from otsm_rt import supervision as sv
+from otsm_rt.bus import ERROR_REASONS, describe, error_reasons, send_final
+from otsm_rt.codec import ControlCmd, DriveStatus, Fault, LinkState, MsgType, Reject, State, Target
 from otsm_rt.config import ControllerConfig
 from otsm_rt.reference import Reference
 from otsm_rt.regime import RegimeTracker
@@ -61,6 +88,8 @@ LATENCY_RING = 1 << 16          # ~65 s of 1 kHz samples (512 KiB, allocated onc
 REGIME_WINDOW_S = 0.2           # RegimeTracker window (samples = this / period)
 MAX_RECV_TIMEOUT_S = 0.1        # upper bound on one bus.recv: stop/signal latency
 REOPEN_BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0)
+MAX_DRAIN = 512                 # frames taken per wake-up at most (a babbler cannot stall it)
+EVENT_LOG_INTERVAL_S = 1.0      # overrun / bus-error / stale log lines: at most one a second
 SEND_FAILURES_BEFORE_REOPEN = 200   # consecutive failed sends that mean "the backend is gone"
 SETPOINT_LOG_INTERVAL_S = 1.0  # also the drive-status log interval
 
@@ -70,6 +99,9 @@ _log = olog.get_logger("otsm.controller")
 _INIT, _READY, _ACTIVE, _FAULT, _STOPPED = (State.INIT, State.READY, State.ACTIVE, State.FAULT,
                                             State.STOPPED)
 _F_LIMIT = Fault.LIMIT
+_STALE_BIT = int(DriveStatus.STALE_COMMANDS)
+#: Faults after which the feedback is still trusted: safe_state brake may stop the axis.
+_BRAKE_FAULTS = int(Fault.LIMIT | Fault.BUS_ERROR)
 _ForceCommand = codec.ForceCommand
 _encode = codec.encode
 
@@ -84,8 +116,9 @@ def fault_names(faults: int) -> str:
 class ControllerCore:
     """The controller's state machine: frames and time in, frames out. No I/O, no sleeping.
 
-    ``now`` is monotonic seconds (any origin; tests use 0.0). Receive timestamps
-    (``msg.timestamp``) are only used for the reaction-latency figure, in :meth:`on_sent`.
+    ``now`` is monotonic seconds (any origin; tests use 0.0). ``msg.timestamp`` minus
+    :attr:`clock_offset` is a frame's arrival on that clock (see the module docstring): tests
+    script kernel timestamps by setting ``msg.timestamp`` with the offset left at 0.
     """
 
     def __init__(self, cfg: ControllerConfig, *, auto_enable: bool = False,
@@ -98,6 +131,11 @@ class ControllerCore:
         self.U = float(cfg.force_bound)
         self.period = float(cfg.period_s)
         self.timeout = float(cfg.watchdog.feedback_timeout_periods) * self.period
+        self.max_age = float(cfg.max_feedback_age_s)
+        self.stale_max = cfg.watchdog.stale_max
+        self.brake = cfg.watchdog.safe_state == "brake"
+        self._v_stop = self.U / float(cfg.mass) * self.period  # one period of full braking
+        self.clock_offset = 0.0         # wall - loop clock, set by run() per wake-up
         self.status_period = 1.0 / float(cfg.watchdog.status_rate_hz)
         self._law = laws.make_law(cfg.law, cfg.mass, cfg.force_bound)
         self._control = self._law.control
@@ -107,6 +145,7 @@ class ControllerCore:
         self._enc_id = codec.frame_id(node, MsgType.ENCODER)
         self._sp_id = codec.frame_id(node, MsgType.SETPOINT)
         self._ctl_id = codec.frame_id(node, MsgType.CONTROL)
+        self._cmd_id = codec.frame_id(node, MsgType.FORCE_COMMAND)
         self._ids = frozenset((self._enc_id, self._sp_id, self._ctl_id))
         self.limits = cfg.limits
         self._violation = cfg.limits.violation
@@ -130,15 +169,31 @@ class ControllerCore:
         self.last_force = 0.0
         self.last_s = math.nan
         self.drive_status = 0           # Encoder.status nibble (0 = drive OK), logged on change
-        # reject-rate window over the last N received frames of our ids: O(1) ring of 0/1
-        self._win = bytearray(cfg.watchdog.reject_window)
-        self._win_i = 0
-        self._win_ones = 0
-        self._reject_max = cfg.watchdog.reject_max
+        # E2E link supervision: the Encoder stream (judged for missing data too) and the host
+        # stream (Setpoint/Control: events, so bad data only)
+        wdc = cfg.watchdog
+        self.feedback_link = sv.LinkSupervisor(wdc.reject_window, wdc.reject_max, wdc.lost_max)
+        self.host_link = sv.LinkSupervisor(wdc.reject_window, wdc.reject_max, 0)
+        self._wrong_seq_lost = self.validator.max_delta + 1
+        # freshness and self-monitoring
+        self.stale = 0                  # newest Encoder frames too old to act on
+        self.stale_by_drive = 0         # Encoder frames whose drive refused a stale command
+        self._stale_run = 0
+        self._drive_stale_run = 0
+        self.superseded = 0             # valid Encoder frames a newer queued one replaced
+        self.overruns = 0
+        self.overrun_max_ms = 0.0
+        self.batches = 0
+        self.bus_errors = dict.fromkeys(ERROR_REASONS, 0)
+        self._braking = False
+        self._safe_due = False          # a fault/stop in this batch wants a safe command
+        self._log_at: dict[str, float] = {}
+        self._log_skipped: dict[str, int] = {}
         # tx
         self._cmd_ctr = codec.AliveCounter()
         self._status_ctr = codec.AliveCounter()
         self._rejects_ctr = codec.AliveCounter()
+        self._health_ctr = codec.AliveCounter()
         self._reasons = tuple(Reject)
         self._reason_i = 0
         self._next_status = now
@@ -158,6 +213,7 @@ class ControllerCore:
         self.error_frames = 0
         self.foreign_frames = 0
         self.send_failures = 0
+        self.reopens = 0
         self.setpoint_rejected = 0
         self.latency_discarded = 0
         self.internal_errors = 0
@@ -194,24 +250,88 @@ class ControllerCore:
                 d = t
         return d
 
+    def arrival(self, msg: can.Message, now: float) -> float:
+        """*msg*'s arrival on the loop's clock: its receive timestamp less :attr:`clock_offset`;
+        ``now`` for a frame without one (0.0) or one stamped after ``now``."""
+        ts = msg.timestamp
+        if not ts:
+            return now
+        a = ts - self.clock_offset
+        return a if a < now else now
+
     def on_message(self, msg: can.Message, now: float) -> list[can.Message]:
         """One received frame -> frames to send now (usually one ForceCommand or nothing)."""
-        if msg.is_error_frame:
-            return self._on_error_frame(msg, now)
-        if msg.arbitration_id not in self._ids:
-            # Not ours (a backend without filtering, or a shared bus): ignore, not a reject.
-            self.foreign_frames += 1
-            return []
-        frame = self.validator.check(msg)
-        if frame is None:
-            return self._on_rejected(now)
-        self._window_push(0)
-        aid = msg.arbitration_id
-        if aid == self._enc_id:
-            return self._on_encoder(frame, msg, now)
-        if aid == self._sp_id:
-            return self._on_setpoint(frame, now)
-        return self._on_control(frame, now)
+        return self.on_frames(((self.arrival(msg, now), msg),), now)
+
+    def on_frames(self, batch: Sequence[tuple[float, can.Message]],
+                  now: float) -> list[can.Message]:
+        """Everything one wake-up drained, as ``(arrival, msg)`` in receive order.
+
+        Error, Control and Setpoint frames take effect in order; every Encoder frame is
+        validated, supervised and checked against the limits, but only the newest valid one is
+        answered -- and only if it is fresh (at most ``max_feedback_age`` old at *now*). At most
+        one ForceCommand per batch: that answer, or the safe command a fault in the batch asks
+        for.
+        """
+        out: list[can.Message] = []
+        newest = None
+        newest_at = 0.0
+        first = math.inf
+        ids = self._ids
+        enc_id = self._enc_id
+        check = self.validator.check
+        self.batches += 1
+        for arrival, msg in batch:
+            if arrival < first:
+                first = arrival
+            if msg.is_error_frame:
+                self._on_error_frame(msg, now)
+                continue
+            aid = msg.arbitration_id
+            if aid not in ids:
+                # Not ours (a backend without filtering, or a shared bus): ignore, not a reject.
+                self.foreign_frames += 1
+                continue
+            lost0 = self.validator.lost_frames
+            frame = check(msg)
+            if aid == enc_id:
+                if frame is None:
+                    self._on_feedback_rejected(now)
+                    continue
+                self._on_feedback(frame, self.validator.lost_frames - lost0, arrival, now)
+                if newest is not None:
+                    self.superseded += 1
+                newest, newest_at = (frame, msg), arrival
+                continue
+            if frame is None:
+                self._on_host_rejected(now)
+                continue
+            self.host_link.push(sv.OK)
+            if aid == self._sp_id:
+                self._on_setpoint(frame, arrival)
+            else:
+                out += self._on_control(frame, arrival)
+        if now - first > self.timeout:
+            self.on_loop_gap(now - first, now)
+        if newest is not None:
+            out += self._respond(newest[0], newest[1], newest_at, now)
+        if self._safe_due:
+            self._safe_due = False
+            if not any(m.arbitration_id == self._cmd_id for m in out):
+                out.append(self._safe_command())
+        return out
+
+    def on_loop_gap(self, gap: float, now: float) -> None:
+        """The loop was away *gap* seconds (stalled, descheduled, SIGSTOP). Longer than the
+        feedback timeout is an overrun: counted, logged (at most once a second), published."""
+        if gap <= self.timeout:
+            return
+        self.overruns += 1
+        ms = gap * 1e3
+        if ms > self.overrun_max_ms:
+            self.overrun_max_ms = ms
+        self._event_limited("overrun", now, gap_ms=round(ms, 3),
+                            timeout_ms=round(self.timeout * 1e3, 3), overruns=self.overruns)
 
     def on_timer(self, now: float) -> list[can.Message]:
         """Watchdog, periodic safe commands while feedback is lost, status frames."""
@@ -233,6 +353,7 @@ class ControllerCore:
         if now >= self._next_status:
             out.append(self._status_frame())
             out.append(self._rejects_frame())
+            out.append(self._health_frame())
             nxt = self._next_status + self.status_period
             self._next_status = nxt if nxt > now else now + self.status_period
         return out
@@ -275,10 +396,12 @@ class ControllerCore:
             self._fault(Fault.BUS_OFF, "receive failed", error=str(exc) or type(exc).__name__)
         return [self._safe_command()]
 
-    def on_bus_reopened(self, description: str) -> None:
+    def on_bus_reopened(self, description: str, after_s: float | None = None) -> None:
         self.bus_failing = False
         self.consecutive_send_failures = 0
-        olog.event(self.log, "bus_reopened", bus=description)
+        self.reopens += 1
+        olog.event(self.log, "bus_reopened", bus=description, after_s=after_s,
+                   reopens=self.reopens)
 
     def on_internal_error(self, exc: BaseException, now: float) -> list[can.Message]:
         """A bug in a handler must not leave the axis driven: FAULT(INTERNAL), safe command."""
@@ -305,7 +428,8 @@ class ControllerCore:
         """One line for systemd's STATUS= (shown by ``systemctl status``)."""
         return (f"{self.state.name} faults={fault_names(self.faults)} "
                 f"regime={self._regime_name()} rejected={self.validator.total_rejected} "
-                f"latency_us={self.last_latency_us:.0f}")
+                f"latency_us={self.last_latency_us:.0f} stale={self.stale} "
+                f"overruns={self.overruns}")
 
     def stats(self) -> dict[str, Any]:
         """Counters and the reaction-latency summary (microseconds), for tools and the stats line."""
@@ -321,6 +445,14 @@ class ControllerCore:
             "rejected_total": v.total_rejected,
             "rejected_by_reason": by_reason,
             "lost_frames": v.lost_frames,
+            "superseded": self.superseded,
+            "stale": self.stale,
+            "stale_by_drive": self.stale_by_drive,
+            "overruns": self.overruns,
+            "overrun_max_ms": round(self.overrun_max_ms, 3),
+            "feedback_link": self.feedback_link.state.name,
+            "host_link": self.host_link.state.name,
+            "bus_errors": {k: n for k, n in self.bus_errors.items() if n},
             "setpoint_rejected": self.setpoint_rejected,
             "error_frames": self.error_frames,
             "foreign_frames": self.foreign_frames,
@@ -330,52 +462,87 @@ class ControllerCore:
         }
 
     # ------------------------------------------------------------------ handlers
-    def _on_encoder(self, frame: Any, msg: can.Message, now: float) -> list[can.Message]:
+    def _on_feedback(self, frame: Any, lost: int, arrival: float, now: float) -> None:
+        """Every valid Encoder frame, answered or not: supervision, watchdog, drive, limits."""
+        link = self.feedback_link
+        if lost:
+            link.push(sv.NODATA, lost)
+        if link.push(sv.OK) is LinkState.NODATA:
+            self._link_fault(link, Fault.FEEDBACK_TIMEOUT, "too many encoder frames missing")
         x = frame.position
         v = frame.velocity
         self.last_answered = frame.counter
         self.last_position = x
         self.last_velocity = v
-        self._fb_last = now
-        if frame.status != self.drive_status:
+        if self._fb_last is None or arrival > self._fb_last:
+            self._fb_last = arrival
+        status = frame.status
+        if status != self.drive_status:
             # A flapping drive bit (e.g. its command timeout on a stalled bus) must not turn the
             # per-frame path into a logging loop: at most one line per second, with a count.
             if now - self._ds_log_at >= SETPOINT_LOG_INTERVAL_S:
-                olog.event(self.log, "drive_status", level="warning" if frame.status else "info",
-                           old=self.drive_status, new=frame.status,
+                olog.event(self.log, "drive_status", level="warning" if status else "info",
+                           old=self.drive_status, new=status,
                            changes_not_logged=self._ds_log_skipped)
                 self._ds_log_at = now
                 self._ds_log_skipped = 0
             else:
                 self._ds_log_skipped += 1
-            self.drive_status = frame.status
+            self.drive_status = status
         if self._fb_lost:
             self._fb_lost = False
             olog.event(self.log, "feedback_resumed", counter=frame.counter,
                        state=self.state.name)
-        state = self.state
-        if state is _INIT:
+        if self.state is _INIT:
             self._set_state(_READY, "valid feedback")
             if self.auto_enable:
                 self._set_state(_ACTIVE, "auto-enable")
-            state = self.state
-        if self._violation(x, v) is not None:
-            if not self.faults & _F_LIMIT:
-                lim = self.limits
-                self._fault(_F_LIMIT, "position/velocity limit", position=x, velocity=v,
-                            position_min=lim.position_min, position_max=lim.position_max,
-                            velocity_max=lim.velocity_max)
-            state = self.state
+        if status & _STALE_BIT and self.state is _ACTIVE:
+            self.stale_by_drive += 1
+            self._drive_stale_run += 1
+            if self._drive_stale_run >= self.stale_max:
+                self._fault(Fault.FEEDBACK_STALE, "the drive refuses our commands as stale",
+                            why="the answered sample was older than the drive's bound on "
+                                "arrival (a slow path before the controller's receive stamp)",
+                            frames=self._drive_stale_run)
+        else:
+            self._drive_stale_run = 0
+        if self._violation(x, v) is not None and not self.faults & _F_LIMIT:
+            lim = self.limits
+            self._fault(_F_LIMIT, "position/velocity limit", position=x, velocity=v,
+                        position_min=lim.position_min, position_max=lim.position_max,
+                        velocity_max=lim.velocity_max)
+
+    def _respond(self, frame: Any, msg: can.Message, arrival: float,
+                now: float) -> list[can.Message]:
+        """The ForceCommand for the newest valid Encoder frame of a batch, if it is fresh."""
+        age = now - arrival
+        if age > self.max_age:
+            self.stale += 1
+            self._stale_run += 1
+            self._event_limited("stale_feedback", now, age_ms=round(age * 1e3, 3),
+                                max_age_ms=round(self.max_age * 1e3, 3), stale=self.stale)
+            if self._stale_run >= self.stale_max and self.state is not State.STOPPED:
+                self._fault(Fault.FEEDBACK_STALE, "feedback too old to act on",
+                            age_ms=round(age * 1e3, 3), max_age_ms=round(self.max_age * 1e3, 3),
+                            frames=self._stale_run)
+                self._safe_due = True
+            return []
+        self._stale_run = 0
+        x = frame.position
+        v = frame.velocity
+        state = self.state
         if state is _ACTIVE:
             ref = self.reference
             if not ref.running:
-                ref.run(now)
-            self._ref_used_at = now
-            x1, x2 = ref.error(x, v, now)
+                ref.run(arrival)
+            self._ref_used_at = arrival
+            x1, x2 = ref.error(x, v, arrival)
             u, s = self._control(x1, x2)
             if u != u or s != s:
                 # NaN u must never reach the wire; NaN s gives u = 0 by sign(NaN) := 0, which
                 # would be an *active* zero: an uncontrolled axis with no fault. Both: a bug.
+                self._safe_due = False
                 return self.on_internal_error(
                     ValueError(f"law returned u={u!r} s={s!r} at x={x!r} v={v!r}"), now)
             U = self.U
@@ -388,7 +555,16 @@ class ControllerCore:
             cmd = _ForceCommand(u, frame.counter, False, False, self._cmd_ctr.next())
         else:
             u = 0.0
-            cmd = _ForceCommand(0.0, frame.counter, True, state is _FAULT, self._cmd_ctr.next())
+            if self._braking:
+                if v > self._v_stop:
+                    u = -self.U
+                elif v < -self._v_stop:
+                    u = self.U
+                else:
+                    self._braking = False
+                    olog.event(self.log, "braked_to_standstill", velocity=v,
+                               state=state.name)
+            cmd = _ForceCommand(u, frame.counter, True, state is _FAULT, self._cmd_ctr.next())
             self.safe_commands += 1
         self.last_force = u
         out = _encode(cmd, self.node_id)
@@ -396,9 +572,10 @@ class ControllerCore:
         self._answer_rx = msg.timestamp
         self.cycles += 1
         self.commands += 1
+        self._safe_due = False
         return [out]
 
-    def _on_setpoint(self, frame: Any, now: float) -> list[can.Message]:
+    def _on_setpoint(self, frame: Any, now: float) -> None:
         p = frame.position
         v = frame.velocity
         ref = self.reference
@@ -407,7 +584,7 @@ class ControllerCore:
             self.setpoint_rejected += 1
             olog.event(self.log, "setpoint_rejected", level="warning", reason=bad,
                        kept_position=ref.position, kept_velocity=ref.velocity)
-            return []
+            return
         if ref.set(p, v, now):
             if self.state is _ACTIVE:
                 ref.run(now)  # ACTIVE, no encoder frame since ENABLE yet: the ramp starts here
@@ -420,7 +597,6 @@ class ControllerCore:
                 self._sp_log_skipped = 0
             else:
                 self._sp_log_skipped += 1
-        return []
 
     def _on_control(self, frame: Any, now: float) -> list[can.Message]:
         if not int(frame.target) & Target.CONTROLLER:
@@ -437,8 +613,10 @@ class ControllerCore:
                            else "no valid feedback yet")
         elif cmd == ControlCmd.DISABLE:
             if state == State.ACTIVE:
+                self._braking = self.brake
                 self._set_state(State.READY, "DISABLE")
-                return [self._safe_command()]
+                if not self._braking:
+                    self._safe_due = True
         elif cmd == ControlCmd.CLEAR_FAULT:
             if state == State.FAULT:
                 return self._clear_fault()
@@ -459,14 +637,17 @@ class ControllerCore:
             persisting.append("BUS_OFF (bus still failing)")
         if self.controller_bus_off:
             persisting.append("BUS_OFF (CAN controller bus-off, no restart seen)")
+        for name, link in (("feedback", self.feedback_link), ("host", self.host_link)):
+            if link.state is LinkState.INVALID or link.state is LinkState.NODATA:
+                persisting.append(f"{name} link {link.state.name} (errors={link.errors} "
+                                  f"missing={link.nodata} in the last {link.window} frames)")
         if persisting:
             olog.event(self.log, "clear_refused", level="warning",
                        faults=fault_names(self.faults), persisting=persisting)
             return []
         old = self.faults
         self.faults = 0
-        self._win[:] = bytes(len(self._win))
-        self._win_ones = 0
+        self._stale_run = self._drive_stale_run = 0
         olog.event(self.log, "fault_cleared", faults=fault_names(old))
         if self._fb_lost or self._fb_last is None:
             self._set_state(State.INIT, "fault cleared, waiting for feedback")
@@ -476,52 +657,78 @@ class ControllerCore:
                 self._set_state(State.ACTIVE, "auto-enable")
         return []
 
-    def _on_rejected(self, now: float) -> list[can.Message]:
-        self._window_push(1)
-        if self._win_ones >= self._reject_max and not self.faults & Fault.REJECT_RATE:
-            v = self.validator
-            last = v.last_reason
-            self._fault(Fault.REJECT_RATE, "too many rejected frames",
-                        rejected=self._win_ones, window=len(self._win), max=self._reject_max,
-                        last_reason=getattr(last, "name", last), last_detail=v.last_detail)
-            return [self._safe_command()]
-        return []
+    def _on_feedback_rejected(self, now: float) -> None:
+        """A rejected Encoder frame: bad data (ERROR), or for a counter jump beyond max_delta,
+        missing data (at least max_delta frames lost, and this one is discarded)."""
+        if self.validator.last_reason is Reject.WRONG_SEQUENCE:
+            st = self.feedback_link.push(sv.NODATA, self._wrong_seq_lost)
+        else:
+            st = self.feedback_link.push(sv.ERROR)
+        if st is LinkState.INVALID:
+            self._link_fault(self.feedback_link, Fault.REJECT_RATE,
+                             "too many rejected encoder frames")
+        elif st is LinkState.NODATA:
+            self._link_fault(self.feedback_link, Fault.FEEDBACK_TIMEOUT,
+                             "too many encoder frames missing")
 
-    def _on_error_frame(self, msg: can.Message, now: float) -> list[can.Message]:
+    def _on_host_rejected(self, now: float) -> None:
+        if self.host_link.push(sv.ERROR) is LinkState.INVALID:
+            self._link_fault(self.host_link, Fault.REJECT_RATE,
+                             "too many rejected setpoint/control frames", brake=True)
+
+    def _link_fault(self, link: sv.LinkSupervisor, bit: int, what: str,
+                    brake: bool = False) -> None:
+        if self.faults & bit:
+            return
+        v = self.validator
+        last = v.last_reason
+        self._fault(bit, what, link="host" if link is self.host_link else "feedback",
+                    errors=link.errors, missing=link.nodata, window=link.window,
+                    max_errors=link.max_error, max_missing=link.max_nodata,
+                    last_reason=getattr(last, "name", last), last_detail=v.last_detail,
+                    brake=brake)
+        self._safe_due = True
+
+    def _on_error_frame(self, msg: can.Message, now: float) -> None:
+        """Count the error frame by reason; fault only on bus-off and (by default) on
+        error-passive: warnings, protocol and ACK errors are transients CAN retries itself."""
         self.error_frames += 1
-        cls = msg.arbitration_id
-        data = bytes(msg.data)
-        if cls & CAN_ERR_RESTARTED or (cls == CAN_ERR_CRTL and len(data) > 1
-                                       and data[1] == CAN_ERR_CRTL_ACTIVE):
-            self.controller_bus_off = False
-            olog.event(self.log, "bus_restarted", error_class=f"0x{cls:03x}")
-            return []
-        if cls & CAN_ERR_BUSOFF:
+        reasons = error_reasons(msg)
+        counts = self.bus_errors
+        for r in reasons:
+            counts[r] += 1
+        cls = f"0x{msg.arbitration_id:03x}"
+        if "bus_off" in reasons:
             self.controller_bus_off = True
-            if self.faults & Fault.BUS_OFF:
-                return []
-            self._fault(Fault.BUS_OFF, "controller bus-off (error frame)",
-                        error_class=f"0x{cls:03x}")
-            return [self._safe_command()]
-        if not self.cfg.watchdog.bus_error_fault:
-            if self.error_frames == 1:
-                olog.event(self.log, "bus_error_ignored", level="warning",
-                           error_class=f"0x{cls:03x}", data=data.hex(),
-                           why="watchdog.bus_error_fault is false")
-            return []
-        if self.faults & Fault.BUS_ERROR:
-            return []
-        self._fault(Fault.BUS_ERROR, "error frame", error_class=f"0x{cls:03x}", data=data.hex())
-        return [self._safe_command()]
+            if not self.faults & Fault.BUS_OFF:
+                self._fault(Fault.BUS_OFF, "controller bus-off (error frame)", error_class=cls)
+                self._safe_due = True
+            return
+        if "restarted" in reasons or "error_active" in reasons:
+            self.controller_bus_off = False
+            olog.event(self.log, "bus_restarted", error_class=cls, reasons=reasons)
+        if "error_passive" in reasons:
+            if self.cfg.watchdog.bus_error_fault:
+                if not self.faults & Fault.BUS_ERROR:
+                    self._fault(Fault.BUS_ERROR, "CAN controller error-passive",
+                                error_class=cls, data=bytes(msg.data).hex(), brake=True)
+                    self._safe_due = True
+                return
+            reasons = [*reasons, "(watchdog.bus_error_fault is false)"]
+        self._event_limited("bus_error", now, error_class=cls, reasons=reasons,
+                            data=bytes(msg.data).hex())
+
+    def _event_limited(self, name: str, now: float, **fields: Any) -> None:
+        """A warning line at most once per EVENT_LOG_INTERVAL_S per event, with a count."""
+        if now - self._log_at.get(name, -math.inf) >= EVENT_LOG_INTERVAL_S:
+            olog.event(self.log, name, level="warning",
+                       not_logged=self._log_skipped.get(name, 0), **fields)
+            self._log_at[name] = now
+            self._log_skipped[name] = 0
+        else:
+            self._log_skipped[name] = self._log_skipped.get(name, 0) + 1
 
     # ------------------------------------------------------------------ helpers
-    def _window_push(self, bit: int) -> None:
-        i = self._win_i
-        self._win_ones += bit - self._win[i]
-        self._win[i] = bit
-        i += 1
-        self._win_i = 0 if i == len(self._win) else i
-
     def _set_state(self, new: State, reason: str) -> None:
         old = self.state
         if new == old:
@@ -533,10 +740,20 @@ class ControllerCore:
             self.reference.halt(self._ref_used_at)
         if new == State.ACTIVE:
             self.regime.reset()  # classify this activation only
+            self._braking = False
         olog.event(self.log, "state", old=old.name, new=new.name, reason=reason)
 
-    def _fault(self, bit: int, cause: str, **detail: Any) -> None:
-        """Latch *bit*, log it once, go to FAULT. The caller sends the safe command."""
+    def _fault(self, bit: int, cause: str, brake: bool = False, **detail: Any) -> None:
+        """Latch *bit*, log it once, go to FAULT. The caller sends the safe command.
+
+        *brake*: the feedback is still trusted, so ``safe_state: brake`` may stop the axis
+        (also implied by the bits in _BRAKE_FAULTS); any other fault ends a braking at once.
+        """
+        if self.brake and (brake or bit & _BRAKE_FAULTS):
+            if self.state is _ACTIVE:
+                self._braking = True
+        else:
+            self._braking = False
         new = bit & ~self.faults
         self.faults |= bit
         if new:
@@ -566,6 +783,12 @@ class ControllerCore:
             state=int(self.state), faults=int(self.faults), regime=int(self.regime.regime),
             safe=self.state != State.ACTIVE, rejected_total=self.validator.total_rejected,
             latency_us=int(self.last_latency_us), counter=self._status_ctr.next()), self.node_id)
+
+    def _health_frame(self) -> can.Message:
+        return codec.encode(codec.ControllerHealth(
+            feedback_link=int(self.feedback_link.state), host_link=int(self.host_link.state),
+            overruns=self.overruns, stale=self.stale, superseded=self.superseded,
+            counter=self._health_ctr.next()), self.node_id)
 
     def _rejects_frame(self) -> can.Message:
         reason = self._reasons[self._reason_i]
@@ -602,13 +825,21 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
         duration: float | None = None, stop: threading.Event | None = None,
         reopen: Callable[[], can.BusABC] | None = None,
         clock: Callable[[], float] = time.monotonic, wall: Callable[[], float] = time.time,
-        hooks: LoopHooks | None = None, log: Any = None) -> int:
+        hooks: LoopHooks | None = None, log: Any = None,
+        sleep: Callable[[float], None] = time.sleep) -> int:
     """Run the controller loop on *bus* until *stop* is set, STOP arrives or *duration* ends.
 
     Returns 0. Never raises on bus errors: a failing send/recv latches FAULT(BUS_OFF), the loop
     keeps going and, when the backend is gone, reopens it via *reopen* with backoff. On exit:
     STOPPING=1, final status + safe command (last frame on the bus), drained, bus shut down --
     also when the loop itself raises (a bug outside the handlers), which is then re-raised.
+
+    Each wake-up: block in ``recv`` until a frame or the core's next deadline, then take
+    everything queued without blocking (at most MAX_DRAIN frames), sample the wall-monotonic
+    clock offset once, and hand the batch to :meth:`ControllerCore.on_frames` as
+    ``(arrival, msg)``. A timed wake-up later than the feedback timeout is an overrun. The
+    reopen backoff (REOPEN_BACKOFF_S) only starts over once a frame was received again: a
+    reopen that "succeeds" on a link that is down (bind works there) does not reset it.
     """
     log = log if log is not None else _log
     stop = stop if stop is not None else threading.Event()
@@ -625,6 +856,7 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
     next_ping = now
     revision = core.revision
     backoff_i = 0
+    batch: list[can.Message] = []
 
     def transmit(msgs: Sequence[can.Message], now: float) -> None:
         nonlocal dead
@@ -645,6 +877,8 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
         notifier.ready(core.status_line())
     olog.event(log, "running", bus=describe(bus), node_id=core.node_id,
                period_ms=core.period * 1e3, timeout_ms=round(core.timeout * 1e3, 3),
+               max_feedback_age_ms=round(core.max_age * 1e3, 3),
+               safe_state="brake" if core.brake else "zero",
                auto_enable=core.auto_enable,
                watchdog_interval_s=wd, notify=bool(notifier is not None
                                                     and getattr(notifier, "enabled", False)))
@@ -658,7 +892,7 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
                 break
             if dead:
                 bus, dead, backoff_i = _recover(bus, core, reopen, backoff_i, stop, notifier, wd,
-                                                clock, log)
+                                                clock, log, sleep)
                 recv = bus.recv
                 send = bus.send
                 now = clock()
@@ -674,27 +908,50 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
                 timeout = MAX_RECV_TIMEOUT_S
             elif timeout < 0.0:
                 timeout = 0.0
+            t_wait = now
+            rx_exc: BaseException | None = None
+            batch.clear()
             try:
                 msg = recv(timeout)
-            except Exception as exc:  # any receive failure is a bus failure, never a crash
-                now = clock()
-                for m in core.on_bus_down(exc, now):
-                    try:  # best effort; success is not "recovered" (receiving still failed)
-                        send(m)
-                    except Exception as send_exc:
-                        core.on_send_error(m, send_exc, now)
-                dead = True
-                continue
-            now = clock()
-            backoff_i = 0
-            try:
                 if msg is not None:
+                    batch.append(msg)
+                    while len(batch) < MAX_DRAIN:
+                        m = recv(0.0)
+                        if m is None:
+                            break
+                        batch.append(m)
+            except Exception as exc:  # any receive failure is a bus failure, never a crash
+                rx_exc = exc
+            now = clock()
+            if not batch:
+                if rx_exc is not None:
+                    for m in core.on_bus_down(rx_exc, now):
+                        try:  # best effort; success is not "recovered" (receiving failed)
+                            send(m)
+                        except Exception as send_exc:
+                            core.on_send_error(m, send_exc, now)
+                    dead = True
+                    continue
+                late = now - t_wait - timeout
+                if late > core.timeout:
+                    core.on_loop_gap(late, now)
+            else:
+                backoff_i = 0  # frames flow again: the next failure starts the backoff over
+            try:
+                if batch:
                     if on_frame is not None:
-                        on_frame(msg)
+                        for m in batch:
+                            on_frame(m)
                         now = clock()
-                    out = core.on_message(msg, now)
+                    core.clock_offset = wall() - now
+                    arrival = core.arrival
+                    out = core.on_frames([(arrival(m, now), m) for m in batch], now)
                     if out:
                         transmit(out, now)
+                if rx_exc is not None:  # the drain failed after those frames: safe at once
+                    transmit(core.on_bus_down(rx_exc, now), now)
+                    dead = True
+                    continue
                 if now >= core.next_deadline():
                     out = core.on_timer(now)
                     if out:
@@ -733,8 +990,12 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
 
 def _recover(bus: can.BusABC, core: ControllerCore, reopen: Callable[[], can.BusABC] | None,
              backoff_i: int, stop: threading.Event, notifier: Any, wd: float | None,
-             clock: Callable[[], float], log: Any) -> tuple[can.BusABC, bool, int]:
-    """Wait one backoff step (pinging: the loop is alive), then reopen the bus if we can."""
+             clock: Callable[[], float], log: Any,
+             sleep: Callable[[float], None] = time.sleep) -> tuple[can.BusABC, bool, int]:
+    """Wait one backoff step (pinging: the loop is alive), then reopen the bus if we can.
+
+    The step index only grows here; :func:`run` sets it back to 0 when a frame arrives.
+    """
     delay = REOPEN_BACKOFF_S[min(backoff_i, len(REOPEN_BACKOFF_S) - 1)]
     t_end = clock() + delay
     while not stop.is_set() and not core.stop_requested:
@@ -743,7 +1004,7 @@ def _recover(bus: can.BusABC, core: ControllerCore, reopen: Callable[[], can.Bus
             break
         if wd is not None and core.healthy:
             notifier.watchdog()
-        time.sleep(min(left, wd if wd is not None else left, MAX_RECV_TIMEOUT_S))
+        sleep(min(left, wd if wd is not None else left, MAX_RECV_TIMEOUT_S))
     if stop.is_set() or core.stop_requested:
         return bus, True, backoff_i
     if reopen is None:
@@ -757,5 +1018,5 @@ def _recover(bus: can.BusABC, core: ControllerCore, reopen: Callable[[], can.Bus
     except Exception as exc:
         olog.event(log, "bus_reopen_failed", level="warning", error=str(exc), retry_in_s=delay)
         return bus, True, backoff_i + 1
-    core.on_bus_reopened(describe(new))
-    return new, False, 0
+    core.on_bus_reopened(describe(new), delay)
+    return new, False, backoff_i + 1

@@ -36,6 +36,20 @@ wake-up that missed periods integrates the held command only over the sub-steps 
 the timeout and u = 0 over the rest. (So a stall of the emulator itself longer than the timeout
 also times the command out -- its stats line shows it as ``late_ticks``/``missed_periods``.)
 
+The drive disarms itself (ODrive's watchdog; moteus' timeout modes): after a command timeout
+it stays at u = 0 -- flagged COMMAND_TIMEOUT -- until it has seen ``arm_commands`` valid, fresh
+commands in a row whose alive counters follow each other (+1); the last of them is the first
+applied again. (At start the first command arms it at once: there is no stale stream yet.)
+A command is *fresh* when the Encoder frame it answers (``answers``) was sent at most
+``stale_command_periods`` ticks before the tick it would act on: the drive keeps, per alive
+counter, the sample tick of the last frame it sent with it, so it times the whole round trip
+-- which no receive timestamp on the controller's side can (a frame delayed before it reaches
+the bus looks fresh there). A stale command is refused, counted (``stale_commands``), breaks
+an arming run, and sets DriveStatus.STALE_COMMANDS in the next Encoder frame (EmuFlag
+STALE_COMMANDS in EmulatorStatus). So a burst of stale commands can never reach the plant --
+within the reach of a 4-bit counter: an answer 16 ticks older names the same counter as a
+fresh one (the controller answers only its newest frame, so it does not send such bursts).
+
 Received frames with another id are ignored; a ``ForceCommand`` that fails
 :class:`~otsm_rt.validate.RxValidator` (CRC, counter, DLC, range...) is counted by reason and
 never applied; the applied force is clamped to ``+-force_bound`` by the plant (actuator
@@ -56,6 +70,7 @@ from otsm_rt import codec
 from otsm_rt.clock import NS_PER_S, PeriodicScheduler, Tick
 from otsm_rt.codec import (
     AliveCounter,
+    DriveStatus,
     EmuFlag,
     EmulatorDebug,
     EmulatorFaults,
@@ -92,7 +107,7 @@ MAX_DRAIN = 256
 
 #: Encoder.status bit 3 (bits 0-2 are :class:`otsm_rt.codec.EmuFlag`): the measurement did not
 #: fit the frame's range (position +-134.2, velocity +-52.4) and was clipped to it.
-ENCODER_CLIPPED = 0x8
+ENCODER_CLIPPED = int(DriveStatus.CLIPPED)
 
 _P_LO, _P_HI = codec.POSITION_MIN, codec.POSITION_MAX
 _V_LO, _V_HI = codec.VELOCITY_MIN, codec.VELOCITY_MAX
@@ -103,6 +118,9 @@ _XI_LIM = codec.FLOAT_LIMIT
 _F_TIMEOUT = int(EmuFlag.COMMAND_TIMEOUT)
 _F_IGNORING = int(EmuFlag.IGNORING_COMMANDS)
 _F_SILENT = int(EmuFlag.SILENT)
+_F_STALE = int(EmuFlag.STALE_COMMANDS)
+_DS_STALE = int(DriveStatus.STALE_COMMANDS)
+_DS_FROM_FLAGS = int(DriveStatus.COMMAND_TIMEOUT | DriveStatus.IGNORING_COMMANDS)
 
 
 def _clip(x: float, lo: float, hi: float) -> float:
@@ -139,6 +157,14 @@ class EmulatorCore:
         self._ctr_faults = AliveCounter()
         self._last_valid_counter: int | None = None
         self._timeout_periods = float(cfg.command_timeout_periods)
+        self._stale_periods = float(cfg.stale_command_periods)
+        self._arm_commands = int(cfg.arm_commands)
+        self._enc_sent_at = [-(1 << 30)] * 16  # per alive counter: sample tick of the last sent
+        self._enc_id = codec.frame_id(cfg.node_id, MsgType.ENCODER)
+        self._armed = True               # the first command ever arms at once
+        self._arm_run = 0                # fresh in-sequence commands seen while disarmed
+        self._last_cmd_counter: int | None = None
+        self._stale_seen = False         # a stale command refused since the last tick
         self._status_every = max(1, round(1.0 / (cfg.status_rate_hz * cfg.period_s)))
         self._next_status = 0
         self._fault_kinds = tuple(FaultKind)
@@ -167,6 +193,9 @@ class EmulatorCore:
         self.commands_applied = 0  # ticks that took a fresh command
         self.commands_superseded = 0  # valid commands replaced by a newer one before a tick
         self.timeouts = 0  # transitions commanded -> timed out
+        self.stale_commands = 0  # valid commands refused: they answered too old a sample
+        self.arming_refused = 0  # fresh commands not applied while re-arming after a timeout
+        self.rearms = 0  # times the drive armed again after a timeout
         self.timeout_ticks = 0  # ticks spent with u forced to 0 (including before the first)
         self.rx_other = 0  # frames with another id (not for this drive), ignored
         self.rx_error_frames = 0
@@ -205,6 +234,22 @@ class EmulatorCore:
             if frame is None:
                 continue
             self.commands_received += 1
+            c = frame.counter
+            last = self._last_cmd_counter
+            self._last_cmd_counter = c
+            if self.index + 1 - self._enc_sent_at[frame.answers] > self._stale_periods:
+                self.stale_commands += 1
+                self._stale_seen = True
+                self._arm_run = 0
+                continue
+            if not self._armed:
+                self._arm_run = self._arm_run + 1 if last is not None and (c - last) & 15 == 1 \
+                    else 1
+                if self._arm_run < self._arm_commands:
+                    self.arming_refused += 1
+                    continue
+                self._armed = True
+                self.rearms += 1
             if self._pending is not None:
                 self.commands_superseded += 1
             self._pending = frame
@@ -253,6 +298,8 @@ class EmulatorCore:
             if not self._timed_out and self._since is not None:
                 self.timeouts += 1
                 self.validator.reset_sequence(MsgType.FORCE_COMMAND)
+                self._armed = False  # disarmed until arm_commands fresh in-sequence commands
+                self._arm_run = 0
             self.timeout_ticks += 1
         self._timed_out = timed_out
         u = 0.0 if timed_out else self.u_held
@@ -279,6 +326,9 @@ class EmulatorCore:
         flags = _F_TIMEOUT if timed_out else 0
         if self.plan.ignore_commands:
             flags |= _F_IGNORING
+        if self._stale_seen:
+            self._stale_seen = False
+            flags |= _F_STALE
         if silent:
             flags |= _F_SILENT
             self.state = EmuState.SILENT
@@ -302,13 +352,19 @@ class EmulatorCore:
         # silenced ones, as drive firmware would); a repeat re-uses the last valid one
         counter = self._last_valid_counter if action == REPEAT else self._ctr_encoder.next()
         if action != DROP and action != SILENT:
-            enc_msg = self._encoder_frame(pos, vel, flags, counter)
+            status = (flags & _DS_FROM_FLAGS) | (_DS_STALE if flags & _F_STALE else 0)
+            enc_msg = self._encoder_frame(pos, vel, status, counter)
         if enc_msg is not None:
             if action == CORRUPT:
                 inj.corrupt(enc_msg)
             elif action == PASS:
                 self._last_valid_counter = counter
         inj.delay(index, enc_msg, silent, out)
+        if out:  # only Encoder frames so far: what the drive will accept answers to
+            sampled = index - self.plan.delay_periods
+            sent_at = self._enc_sent_at
+            for m in out:
+                sent_at[m.data[1] & 0x0F] = sampled
         if not silent:
             if self.cfg.debug_frames:
                 xi = self.xi
@@ -327,6 +383,7 @@ class EmulatorCore:
 
     def _encoder_frame(self, pos: float, vel: float, flags: int, counter: int
                        ) -> can.Message | None:
+        # flags: the DriveStatus bits of this frame (bit 3, clipped, is added here)
         """The Encoder frame; a measurement outside the frame's range is clipped and flagged
         (ENCODER_CLIPPED), a non-finite one is not sent (counted in ``encoder_not_finite``)."""
         if not (_P_LO <= pos <= _P_HI and _V_LO <= vel <= _V_HI):
@@ -400,6 +457,9 @@ class EmulatorCore:
             "commands_superseded": self.commands_superseded,
             "timeouts": self.timeouts,
             "timeout_ticks": self.timeout_ticks,
+            "stale_commands": self.stale_commands,
+            "arming_refused": self.arming_refused,
+            "rearms": self.rearms,
             "rejected": self.validator.total_rejected,
         }
         counts = self.validator.counts

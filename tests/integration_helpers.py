@@ -10,8 +10,8 @@ Guest timing. In the user-mode-Linux guest the three Python processes (and pytes
 slow CPU: vcan round trips of 0.5-1.2 ms, wake-ups 10-20 ms late routinely and up to ~55 ms
 under host load (measured). The product's default 3-period watchdogs are meant for a real-time
 target; without SCHED_FIFO they trip within the first second in the guest, so every run here
-widens the controller's feedback timeout and the emulator's command timeout to
-:data:`GUEST_TIMEOUT_PERIODS` (200 ms at 1 kHz, ~4x the worst stall seen). The watchdogs
+widens the controller's feedback timeout and feedback age bound and the emulator's command
+timeout to :data:`GUEST_TIMEOUT_PERIODS` (200 ms at 1 kHz, ~4x the worst stall seen). The watchdogs
 themselves are exercised by the kill tests, which check them in periods and frames counted on
 the trace.
 
@@ -55,7 +55,11 @@ EVENT_TIMEOUT_S = 20.0
 GUEST_TIMEOUT_PERIODS = 200
 GUEST_OVERRIDES = (
     f"controller.watchdog.feedback_timeout_periods={GUEST_TIMEOUT_PERIODS}",
+    # the feedback age bound likewise: a guest wake-up tens of ms late makes frames that old
+    f"controller.watchdog.max_feedback_age_periods={GUEST_TIMEOUT_PERIODS}",
     f"plant.command_timeout_periods={GUEST_TIMEOUT_PERIODS}",
+    # and the drive's stale-answer bound (16 = off: a 4-bit counter names no older sample)
+    "plant.stale_command_periods=16",
 )
 RT_FLAGS: tuple[str, ...] = () if os.environ.get("OTSM_IT_RT") == "1" else ("--no-rt",)
 #: Final-error bound factor: |x1| <= CHATTER_K * (U + |xi|max)/m * tau^2, see chatter_bound().

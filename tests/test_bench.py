@@ -619,8 +619,12 @@ def test_relax_timeouts_raises_both_watchdogs_to_the_relaxed_time() -> None:
     want = bench_virtual.RELAXED_TIMEOUT_S
     assert c.watchdog.feedback_timeout_periods * c.period_s == pytest.approx(want)
     assert p.command_timeout_periods * p.period_s == pytest.approx(want)
-    assert relaxed[FEEDBACK_TIMEOUT_KEY]["configured"] == 3.0
+    assert relaxed[FEEDBACK_TIMEOUT_KEY]["configured"] == 10.0
     assert relaxed[FEEDBACK_TIMEOUT_KEY]["used"] == c.watchdog.feedback_timeout_periods
+    # the feedback age bound is relaxed with the feedback timeout, and said so
+    assert c.watchdog.max_feedback_age_periods == c.watchdog.feedback_timeout_periods
+    assert relaxed[FEEDBACK_TIMEOUT_KEY]["max_feedback_age_periods"] == \
+        c.watchdog.max_feedback_age_periods
     assert relaxed[COMMAND_TIMEOUT_KEY]["used"] == p.command_timeout_periods
     # nothing else changes
     base = load_scenario("friction")
@@ -663,8 +667,8 @@ def test_virtual_bus_relaxes_the_watchdogs_and_says_so(tmp_path: Path) -> None:
         assert key in r, key
     relaxed = r["relaxed_timeouts"]
     assert set(relaxed) == {FEEDBACK_TIMEOUT_KEY, COMMAND_TIMEOUT_KEY}
-    for v in relaxed.values():
-        assert v["used"] > v["configured"] == 3.0
+    for key, v in relaxed.items():
+        assert v["used"] > v["configured"] == (10.0 if key == FEEDBACK_TIMEOUT_KEY else 3.0)
         assert v["why"]
     used = relaxed[FEEDBACK_TIMEOUT_KEY]["used"]
     # The configuration the loops really ran with is the relaxed one (run dir and the log).
@@ -691,7 +695,8 @@ def test_virtual_bus_relaxes_the_watchdogs_and_says_so(tmp_path: Path) -> None:
 
 
 def test_virtual_bus_strict_timeouts_and_child_args(tmp_path: Path) -> None:
-    """--strict-timeouts keeps 3 periods (a fault then fails the run, named); --plant-arg
+    """--strict-timeouts keeps the configured 10 periods (a fault then fails the run, named);
+    --plant-arg
     applies in virtual mode too (the injected CRC errors show up as rejected frames)."""
     proc = run_bench("--bus", "virtual", "--duration", "1", "--json", "--no-plot",
                      "--strict-timeouts", "--plant-arg=--corrupt-crc=0.02",
@@ -699,7 +704,7 @@ def test_virtual_bus_strict_timeouts_and_child_args(tmp_path: Path) -> None:
     r = report_of(proc)
     assert r["relaxed_timeouts"] == {}
     running = last_event(tmp_path / "controller.log", "running")
-    assert float(running["timeout_ms"]) == pytest.approx(3.0)
+    assert float(running["timeout_ms"]) == pytest.approx(10.0)
     assert r["rejected_frames"].get("BAD_CRC", 0) > 0
     assert int(r["plant_stats"]["injected_corrupt_crc"]) > 0
     faults = r["controller_faults"]

@@ -51,13 +51,13 @@ def test_enum_values_are_the_contract():
     assert {t.name: t.value for t in MsgType} == {
         "CONTROL": 1, "ENCODER": 2, "FORCE_COMMAND": 3, "SETPOINT": 4, "CONTROLLER_STATUS": 8,
         "CONTROLLER_REJECTS": 9, "EMULATOR_STATUS": 10, "EMULATOR_DEBUG": 11,
-        "EMULATOR_FAULTS": 12,
+        "EMULATOR_FAULTS": 12, "CONTROLLER_HEALTH": 13,
     }  # fmt: skip
     assert [(s.name, s.value) for s in State] == [
         ("INIT", 0), ("READY", 1), ("ACTIVE", 2), ("FAULT", 3), ("STOPPED", 4)]  # fmt: skip
     assert {f.name: f.value for f in Fault} == {
         "FEEDBACK_TIMEOUT": 1, "REJECT_RATE": 2, "BUS_ERROR": 4, "BUS_OFF": 8, "LIMIT": 16,
-        "INTERNAL": 32, "STOP": 64}  # fmt: skip
+        "INTERNAL": 32, "STOP": 64, "FEEDBACK_STALE": 128}  # fmt: skip
     assert [(s.name, s.value) for s in EmuState] == [
         ("INIT", 0), ("RUNNING", 1), ("COMMAND_TIMEOUT", 2), ("SILENT", 3), ("STOPPED", 4)]  # fmt: skip
     assert [(c.name, c.value) for c in ControlCmd] == [
@@ -84,6 +84,8 @@ def test_frames_are_slotted_dataclasses_with_counter_last():
         EmulatorStatus: ["state", "flags", "missed_periods", "lateness_max_us", "counter"],
         EmulatorDebug: ["xi", "applied_force", "counter"],
         EmulatorFaults: ["kind", "count", "counter"],
+        codec.ControllerHealth: ["feedback_link", "host_link", "overruns", "stale",
+                                 "superseded", "counter"],
     }  # fmt: skip
     assert set(expected) == set(codec.FRAME_TYPES.values())
     for cls, fields in expected.items():
@@ -145,7 +147,7 @@ def test_can_filters_pass_exactly_the_requested_standard_ids():
         while (m := rx.recv(timeout=0.2)) is not None:
             got.append((m.arbitration_id, m.is_extended_id))
         assert sorted(got) == [(0x041, False), (0x042, False)]
-        assert len(sent) == 27
+        assert len(sent) == 3 * len(MsgType) == 30
 
 
 # ------------------------------------------------------------------------------------------------
@@ -262,7 +264,7 @@ def test_control_roundtrip_every_command_and_target():
 
 def test_controller_status_roundtrip_and_saturation():
     for state in State:
-        for faults in (0, 1, 0x55, 0x7F):
+        for faults in (0, 1, 0x55, 0x7F, 0xFF):
             out, _ = roundtrip(ControllerStatus(state, faults, faults % 128, bool(faults & 1),
                                                 faults * 100, faults * 7, state))  # fmt: skip
             assert out.state is state and out.faults == faults
@@ -276,7 +278,7 @@ def test_controller_status_roundtrip_and_saturation():
     assert (out.rejected_total, out.latency_us) == (65535, 65535)  # saturated, not wrapped
     out, _ = roundtrip(ControllerStatus(State.ACTIVE, 0, 0, False, 3, 123.7))
     assert out.latency_us == 123
-    for kw, match in (({"state": 5}, "state"), ({"faults": 0x80}, "faults"),
+    for kw, match in (({"state": 5}, "state"), ({"faults": 0x100}, "faults"),
                       ({"faults": -1}, "faults"), ({"regime": 128}, "regime"),
                       ({"rejected_total": -1}, "rejected_total"),
                       ({"latency_us": -5}, "latency_us")):  # fmt: skip
@@ -315,7 +317,7 @@ def test_emulator_status_roundtrip_and_saturation():
     out, _ = roundtrip(EmulatorStatus(EmuState.RUNNING, 0, 2**24, 10**6))
     assert (out.missed_periods, out.lateness_max_us) == (2**24 - 1, 65535)
     with pytest.raises(EncodeError, match="flags"):
-        codec.encode(EmulatorStatus(EmuState.RUNNING, 8, 0, 0), 0)
+        codec.encode(EmulatorStatus(EmuState.RUNNING, 16, 0, 0), 0)
     with pytest.raises(EncodeError, match="state"):
         codec.encode(EmulatorStatus(5, 0, 0, 0), 0)
     with pytest.raises(EncodeError, match="missed_periods"):
@@ -461,13 +463,13 @@ def test_decode_rejects_non_finite_and_out_of_range_floats():
         (MsgType.CONTROL, b"\x00\x01\x03\x00\x00\x00\x01", "reserved"),
         (MsgType.CONTROL, b"\x80\x01\x03" + bytes(4), "reserved"),
         (MsgType.CONTROLLER_STATUS, b"\x50" + bytes(6), "state"),
-        (MsgType.CONTROLLER_STATUS, b"\x00\x80" + bytes(5), "faults"),
+        (MsgType.CONTROLLER_STATUS, b"\x60" + bytes(6), "state"),  # faults: every bit defined
         (MsgType.CONTROLLER_REJECTS, b"\x00\x00" + bytes(5), "reason"),
         (MsgType.CONTROLLER_REJECTS, b"\x00\x0c" + bytes(5), "reason"),
         (MsgType.CONTROLLER_REJECTS, b"\x00\x01\x01" + bytes(4), "reserved"),
         (MsgType.CONTROLLER_REJECTS, b"\x20\x01" + bytes(5), "reserved"),
         (MsgType.EMULATOR_STATUS, b"\x50" + bytes(6), "state"),
-        (MsgType.EMULATOR_STATUS, b"\x00\x08" + bytes(5), "flags"),
+        (MsgType.EMULATOR_STATUS, b"\x00\x10" + bytes(5), "flags"),
         (MsgType.EMULATOR_FAULTS, b"\x00\x08" + bytes(5), "kind"),
         (MsgType.EMULATOR_FAULTS, b"\x00\x00" + bytes(5), "kind"),
         (MsgType.EMULATOR_FAULTS, b"\x00\x01\x80" + bytes(4), "reserved"),
@@ -721,6 +723,7 @@ def test_cantools_dump_cli_opens_the_dbc():
 def test_every_dbc_value_table_is_a_codec_enum_or_bit_set(db):
     """Every VAL_ table, bit masks and booleans included, against the codec's definitions: a
     member renamed or added on either side fails here (names and values)."""
+    from otsm_rt.codec import DriveStatus, LinkState
     from otsm_rt.regime import Regime
     from plant_emulator.emulator import ENCODER_CLIPPED
 
@@ -732,7 +735,7 @@ def test_every_dbc_value_table_is_a_codec_enum_or_bit_set(db):
         ("Control", "Command"): {int(c): c.name for c in ControlCmd},
         ("Control", "Target"): {int(t): t.name for t in (Target.CONTROLLER, Target.EMULATOR,
                                                          Target.ALL)},
-        ("Encoder", "Status"): bits(EmuFlag, "OK") | {ENCODER_CLIPPED: "CLIPPED"},
+        ("Encoder", "Status"): bits(DriveStatus, "OK"),
         ("ForceCommand", "Safe"): safe,
         ("ForceCommand", "Fault"): {0: "OK", 1: "FAULT"},
         ("ControllerStatus", "State"): {int(s): s.name for s in State},
@@ -743,10 +746,17 @@ def test_every_dbc_value_table_is_a_codec_enum_or_bit_set(db):
         ("EmulatorStatus", "State"): {int(s): s.name for s in EmuState},
         ("EmulatorStatus", "Flags"): bits(EmuFlag, "NONE"),
         ("EmulatorFaults", "Kind"): {int(k): k.name for k in FaultKind},
+        ("ControllerHealth", "FeedbackLink"): {int(s): s.name for s in LinkState},
+        ("ControllerHealth", "HostLink"): {int(s): s.name for s in LinkState},
     }
     tables = {(m.name, s.name): {int(k): str(v) for k, v in s.choices.items()}
               for m in db.messages for s in m.signals if s.choices}
     assert tables == expected
+    # the emulator's clipped bit and the two command bits it shares with EmuFlag are the
+    # DriveStatus bits of the same names
+    assert ENCODER_CLIPPED == DriveStatus.CLIPPED
+    assert all(int(DriveStatus[f.name]) == int(f) for f in (EmuFlag.COMMAND_TIMEOUT,
+                                                            EmuFlag.IGNORING_COMMANDS))
     # a bit-set table names single bits only, and every bit the codec accepts has a name
     assert sum(k for k in tables[("ControllerStatus", "Faults")]) == codec._FAULT_MASK
     assert sum(k for k in tables[("EmulatorStatus", "Flags")]) == codec._EMUFLAG_MASK

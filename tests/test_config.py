@@ -157,8 +157,10 @@ def test_shipped_controller_yaml_equals_documented_defaults():
     assert c == ControllerConfig(bus=BusConfig(interface="socketcan", channel="vcan0"))
     assert c.source == str(CONTROLLER_YAML)
     assert (c.node_id, c.mass, c.force_bound, c.law.alpha, c.period_s) == (0, 0.1, 1.0, 0.6, 1e-3)
-    assert c.watchdog.feedback_timeout_periods == 3.0
-    assert math.isclose(c.feedback_timeout_s, 3e-3)
+    assert c.watchdog.feedback_timeout_periods == 10.0
+    assert math.isclose(c.feedback_timeout_s, 10e-3)
+    assert c.watchdog.max_feedback_age_periods == 2.0 and c.watchdog.safe_state == "zero"
+    assert math.isclose(c.max_feedback_age_s, 2e-3)
 
 
 def test_shipped_plant_yaml_equals_documented_defaults():
@@ -262,7 +264,7 @@ def test_scenario_defaults_are_the_reference_example():
     assert (s.controller.mass, s.controller.force_bound, s.controller.law.alpha) == (0.1, 1, 0.6)
     assert (s.plant.initial_position, s.plant.initial_velocity) == (-1.0, 0.0)
     assert s.controller.period_s == 1e-3 and s.controller.node_id == 0
-    assert s.controller.watchdog.feedback_timeout_periods == 3.0
+    assert s.controller.watchdog.feedback_timeout_periods == 10.0
     assert FrictionConfig().coulomb == 0.5
     assert BinaryConfig() == BinaryConfig(amplitude=0.5, switching="poisson", hold_s=0.1)
     e = _raises(scenario_from_dict, {})

@@ -190,8 +190,7 @@ def test_enable_refused_without_feedback_and_in_fault():
     rig.control(ControlCmd.ENABLE)
     assert rig.core.state == State.INIT
     rig = active_rig()
-    rig.deliver(can.Message(is_error_frame=True, arbitration_id=0x080, dlc=8,
-                            data=bytes(8), is_extended_id=False))
+    rig.deliver(_error_frame(*ERROR_PASSIVE))
     assert rig.core.state == State.FAULT
     rig.control(ControlCmd.ENABLE)
     assert rig.core.state == State.FAULT
@@ -573,9 +572,13 @@ def _error_frame(cls: int, data: bytes = bytes(8)) -> can.Message:
     return can.Message(is_error_frame=True, arbitration_id=cls, data=data, is_extended_id=False)
 
 
+#: CAN_ERR_CRTL with data[1] = TX error-passive: the CAN controller's error counter passed 127.
+ERROR_PASSIVE = (0x004, bytes([0, 0x20, 0, 0, 0, 0, 0, 0]))
+
+
 def test_error_frame_faults_bus_error_and_sends_safe_at_once():
     rig = active_rig()
-    frames = rig.deliver(_error_frame(0x008))  # protocol violation
+    frames = rig.deliver(_error_frame(*ERROR_PASSIVE))
     assert one_command(frames).safe
     assert rig.core.state == State.FAULT and rig.core.faults == Fault.BUS_ERROR
     assert rig.core.error_frames == 1
@@ -591,7 +594,7 @@ def test_error_frame_faults_bus_error_and_sends_safe_at_once():
 
 def test_bus_error_fault_can_be_disabled_but_bus_off_cannot():
     rig = active_rig(cfg=make_cfg(watchdog=WatchdogConfig(bus_error_fault=False)))
-    rig.deliver(_error_frame(0x008))
+    rig.deliver(_error_frame(*ERROR_PASSIVE))
     assert rig.core.state == State.ACTIVE and rig.core.error_frames == 1
     rig.deliver(_error_frame(0x040))
     assert rig.core.state == State.FAULT and rig.core.faults == Fault.BUS_OFF
@@ -641,7 +644,7 @@ def test_status_frames_at_rate_and_rejects_round_robin():
 def test_status_reports_faults_and_rejected_total():
     rig = active_rig()
     rig.deliver(rig.bad_crc_msg(-0.5, 0.0))
-    rig.deliver(_error_frame(0x008))
+    rig.deliver(_error_frame(*ERROR_PASSIVE))
     rig.advance(0.2)
     status = [codec.decode(m) for m in rig.sent
               if m.arbitration_id == codec.frame_id(0, MsgType.CONTROLLER_STATUS)]
@@ -785,7 +788,12 @@ def test_receive_failure_sends_the_safe_command_before_the_reopen_backoff():
     assert run(bus, rig.core, stop=stop, hooks=LoopHooks(on_iteration=on_iteration)) == 0
     assert not bus.force_commands()[0].safe  # the active answer to the encoder frame
     i = next(j for j, (k, _) in enumerate(bus.events) if k == "recv_error")
-    kind, frame = bus.events[i + 1]
+    # the loop drains: the failure comes while it takes what is queued behind the frame, so the
+    # answer to that (fresh) frame goes out first -- and the safe command right after it, in
+    # the same wake-up, before any other receive or the reopen backoff
+    kind, answer = bus.events[i + 1]
+    assert kind == "send" and answer == bus.force_commands()[0], bus.events[i:i + 3]
+    kind, frame = bus.events[i + 2]
     assert kind == "send" and isinstance(frame, codec.ForceCommand), bus.events[i:i + 3]
     assert frame.safe and frame.fault and frame.force == 0.0
     assert rig.core.faults & Fault.BUS_OFF

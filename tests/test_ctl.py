@@ -198,7 +198,7 @@ def test_command_done_is_the_controllers_lifecycle():
     assert text.startswith("CLEAR_FAULT refused: still FAULT (FEEDBACK_TIMEOUT)")
     assert "clear the fault first" in refusal(ControlCmd.ENABLE, st(State.FAULT, Fault.LIMIT))
     assert "rejected 2 frame(s)" in refusal(ControlCmd.ENABLE, st(State.INIT), 2)
-    assert fault_list(0) == [] and fault_list(0x7F) == [f.name for f in Fault]
+    assert fault_list(0) == [] and fault_list(0xFF) == [f.name for f in Fault]
 
 
 def test_position_hold_needs_an_unbroken_run_of_the_hold_time():

@@ -387,8 +387,9 @@ def test_a_late_tick_times_out_in_the_right_sub_step():
 
 
 def test_commands_resume_after_a_timeout_with_a_fresh_counter(bench_factory):
-    """After a timeout a restarted controller (counter jumps) is accepted at once."""
-    b = bench_factory(make_cfg())
+    """After a timeout a restarted controller (counter jumps) is accepted at once -- with the
+    re-arming and the staleness check off (arm_commands 1, any age); the defaults are below."""
+    b = bench_factory(make_cfg(arm_commands=1, stale_command_periods=16.0))
 
     def ctl(bench, tick, got):
         if tick.index < 50:
@@ -710,3 +711,101 @@ def test_closed_loop_with_the_controller_reproduces_the_offline_simulation(bench
     assert ts_emu == pytest.approx(ts_sim, abs=5e-3)
     assert abs(xs[-1]) < 1e-2
     assert b.core.timeouts == 0 and b.core.validator.total_rejected == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The drive disarms itself: re-arming after a timeout, stale answers refused
+class CoreRig:
+    """An EmulatorCore driven tick by tick without a bus; commands answer its Encoder frames."""
+
+    def __init__(self, **kw) -> None:
+        self.core = EmulatorCore(make_cfg(**kw))
+        self.ctr = codec.AliveCounter()
+        self.encoders: list = []  # (grid index, decoded Encoder)
+
+    def tick(self) -> list:
+        out = [codec.decode(m) for m in self.core.tick()]
+        enc = [f for f in out if isinstance(f, codec.Encoder)]
+        self.encoders += [(self.core.index, f) for f in enc]
+        return out
+
+    def answer(self, force: float, back: int = 0, counter: int | None = None) -> None:
+        """Answer the Encoder frame sent *back* ticks ago."""
+        _, enc = self.encoders[-1 - back]
+        c = self.ctr.next() if counter is None else counter
+        self.core.on_command_frames([codec.encode(codec.ForceCommand(force, enc.counter,
+                                                                     counter=c), NODE)])
+
+
+def test_after_a_timeout_the_drive_waits_for_n_fresh_in_sequence_commands():
+    rig = CoreRig()  # arm_commands 3, command_timeout 3, stale_command_periods 3
+    rig.tick()
+    for _ in range(5):  # armed at start: the first command acts at once
+        rig.answer(0.5)
+        rig.tick()
+        assert rig.core.u_applied == 0.5
+    for _ in range(4):  # no command: timed out, disarmed
+        rig.tick()
+    assert rig.core.timed_out and rig.core.timeouts == 1 and rig.core.u_applied == 0.0
+    rig.answer(0.5)
+    rig.tick()
+    rig.answer(0.5)
+    rig.tick()
+    assert rig.core.u_applied == 0.0 and rig.core.arming_refused == 2  # two of three
+    jump = (rig.ctr.peek + 5) % 16
+    rig.answer(0.5, counter=jump)  # a counter jump (a restarted controller): rejected, re-sync
+    rig.ctr = codec.AliveCounter((jump + 1) % 16)
+    rig.tick()
+    assert rig.core.validator.counts[Reject.WRONG_SEQUENCE] == 1
+    for _ in range(2):  # the run starts over: two more refused ...
+        rig.answer(0.5)
+        rig.tick()
+    assert rig.core.u_applied == 0.0 and rig.core.rearms == 0 and rig.core.arming_refused == 4
+    rig.answer(0.5)  # ... the third in sequence: armed, applied
+    rig.tick()
+    assert rig.core.u_applied == 0.5 and rig.core.rearms == 1
+    enc = rig.encoders[-1][1]
+    assert not enc.status & codec.DriveStatus.COMMAND_TIMEOUT
+
+
+def test_a_command_answering_a_stale_sample_is_refused_counted_and_flagged():
+    rig = CoreRig()
+    rig.tick()
+    for _ in range(6):
+        rig.answer(0.5)
+        rig.tick()
+    rig.answer(-0.5, back=2)  # acts 3 ticks after its sample: fresh enough
+    rig.tick()
+    assert rig.core.u_applied == -0.5 and rig.core.stale_commands == 0
+    rig.answer(0.25, back=3)  # 4 ticks: refused, the held command stays
+    rig.tick()
+    assert rig.core.u_applied == -0.5 and rig.core.stale_commands == 1
+    assert rig.encoders[-1][1].status & codec.DriveStatus.STALE_COMMANDS
+    assert rig.core.summary()["stale_commands"] == 1
+    rig.answer(0.25)
+    rig.tick()
+    assert not rig.encoders[-1][1].status & codec.DriveStatus.STALE_COMMANDS
+
+
+def test_a_burst_of_stale_commands_after_a_controller_stall_never_reaches_the_plant():
+    """The old FIFO controller after a 12-period stall: 12 answers at once, oldest first.
+    (Shorter than 16 periods: a 4-bit Answers counter cannot tell an answer 16 older.)"""
+    rig = CoreRig()
+    rig.tick()
+    for _ in range(5):
+        rig.answer(0.5)
+        rig.tick()
+    for _ in range(12):  # the controller is stalled: the drive times out
+        rig.tick()
+    assert rig.core.timed_out
+    ctr = rig.ctr
+    burst = [codec.encode(codec.ForceCommand(-1.0, enc.counter, counter=ctr.next()), NODE)
+             for _, enc in rig.encoders[-12:]]
+    rig.core.on_command_frames(burst)
+    rig.tick()
+    # only the fresh tail of the burst (answers to the last 3 frames) counts: two arm the
+    # drive, the third -- the answer to the newest sample -- is the first applied
+    assert rig.core.stale_commands == 9 and rig.core.arming_refused == 2
+    assert rig.core.rearms == 1 and rig.core.commands_applied == 6
+    assert rig.core.u_applied == -1.0
+    assert rig.core.last_answers == rig.encoders[-2][1].counter  # newest before this tick

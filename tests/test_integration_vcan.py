@@ -40,7 +40,8 @@ from integration_helpers import (
 )
 
 from otsm_rt import codec
-from otsm_rt.codec import EmuFlag, EmuState, Fault, FaultKind, MsgType, Reject, State
+from otsm_rt import supervision as sv
+from otsm_rt.codec import EmuFlag, EmuState, Fault, FaultKind, LinkState, MsgType, Reject, State
 from otsm_rt.validate import RxValidator
 
 pytestmark = pytest.mark.vcan
@@ -212,13 +213,18 @@ def test_trace_decodes_and_holds_every_encoder_command_pair(clean: CleanRun, fig
     assert tr.channels.get(f"/axis{NODE}/encoder") == len(enc)
     assert tr.channels.get(f"/axis{NODE}/command") == len(cmds)
     p = pair_commands(tr)
+    cs = clean.stats("controller")
     assert not p.orphans, f"commands answering no waiting encoder: {p.orphans[:3]}"
-    assert not p.skipped, f"{len(p.skipped)} encoder frames never answered: {p.skipped[:3]}"
-    # in order and complete: the answered counters are exactly the encoder counters, frame for
-    # frame (this holds even when the controller lagged more than 15 frames behind, where a
-    # single 4-bit counter alone would be ambiguous)
+    # drain to newest: a frame goes unanswered only when a newer one was queued behind it (or
+    # it was too old to act on), and the controller counted exactly those
+    assert len(p.skipped) == int(cs["superseded"]) + int(cs["stale"]), (
+        len(p.skipped), cs["superseded"], cs["stale"])
+    # in order: the answered counters are exactly the counters of the frames not skipped,
+    # frame for frame
     fresh = [c for _, c in p.pairs]
-    assert [c.frame.answers for c in fresh] == [e.frame.counter for e in enc[:len(fresh)]]
+    skipped = {id(e) for e in p.skipped}
+    kept = [e for e in enc if id(e) not in skipped]
+    assert [c.frame.answers for c in fresh] == [e.frame.counter for e in kept[:len(fresh)]]
     figures("max_encoders_waiting", p.max_depth)
     # the only command that answers nothing new is the shutdown safe command, the last one
     assert p.repeats == [cmds[-1]] and cmds[-1].frame.safe
@@ -227,14 +233,13 @@ def test_trace_decodes_and_holds_every_encoder_command_pair(clean: CleanRun, fig
     # the frame just before it, and the counts agree with the controller's own
     assert all(not c.frame.safe for _, c in p.pairs)
     assert all(e.t_ns <= c.t_ns for e, c in p.pairs)
-    cs = clean.stats("controller")
     assert int(cs["cycles"]) == len(p.pairs)
     assert int(cs["commands"]) == len(cmds) == len(p.pairs) + 1
     # unanswered: only the frames after the last answer -- those the plant sent after the
     # controller's final frame, and those still in its socket when SIGTERM ended the loop
     # after the frame in hand (reported, not asserted: it depends on where the signal fell)
     final_cmd = cmds[-1]
-    assert len(enc) == len(p.pairs) + len(p.tail)
+    assert len(enc) == len(p.pairs) + len(p.skipped) + len(p.tail)
     figures("unanswered_at_stop", sum(e.t_ns < final_cmd.t_ns for e in p.tail))
 
 
@@ -263,7 +268,7 @@ def test_emulator_killed_controller_faults_and_commands_safe(tmp_path, figures) 
     enc = tr.of(MsgType.ENCODER)
     last_enc = enc[-1]
     p = pair_commands(tr)
-    assert not p.orphans and not p.skipped
+    assert not p.orphans and len(p.skipped) == int(cstats["superseded"]) + int(cstats["stale"])
     e_ans, answer = p.pairs[-1]
     assert e_ans is last_enc, "the last Encoder frame before the kill was not answered"
     assert not answer.frame.safe, "the loop was not ACTIVE when the plant died"
@@ -446,17 +451,18 @@ def test_injected_drops_crc_and_repeats_are_detected_exactly(tmp_path, figures) 
     ref: int | None = None
     consumed = lead = 0     # counters used by frames that never became the reference
     lost = ws = ws_gap = bad = rep = 0
-    window: list[int] = []
+    wd = scn.controller.watchdog
+    link = sv.LinkSupervisor(wd.reject_window, wd.reject_max, wd.lost_max)
     reject_rate = False
     for kind, r in seq:
         if kind == "drop":
             consumed += 1
             continue
-        rejected = False
+        outcome = [(sv.OK, 1)]
         if kind == "corrupt":
             bad += 1
             consumed += 1
-            rejected = True
+            outcome = [(sv.ERROR, 1)]
         elif ref is None:
             lead, consumed, ref = consumed, 0, r.frame.counter
             accepted.add(id(r))
@@ -465,20 +471,21 @@ def test_injected_drops_crc_and_repeats_are_detected_exactly(tmp_path, figures) 
             if kind == "repeat":
                 assert d == 0
                 rep += 1
-                rejected = True
+                outcome = [(sv.ERROR, 1)]
             else:
                 assert d == consumed + 1, (d, consumed)  # the gap is exactly the lost counters
                 if d <= 3:
                     lost += d - 1
                     accepted.add(id(r))
+                    outcome = [(sv.NODATA, d - 1), (sv.OK, 1)] if d > 1 else outcome
                 else:
                     ws += 1
                     ws_gap += d - 1
-                    rejected = True
+                    outcome = [(sv.NODATA, 4)]  # max_delta + 1: missing data, not bad data
                 consumed, ref = 0, r.frame.counter
-        window = (window + [int(rejected)])[-scn.controller.watchdog.reject_window:]
-        if rejected and sum(window) >= scn.controller.watchdog.reject_max:
-            reject_rate = True
+        for o, n in outcome:
+            if n and link.push(o, n) is LinkState.INVALID:
+                reject_rate = True
     trailing = consumed
     assert bad == C and rep == R
     assert D + C == lost + ws_gap + lead + trailing
@@ -501,15 +508,16 @@ def test_injected_drops_crc_and_repeats_are_detected_exactly(tmp_path, figures) 
     assert published[Reject.BAD_CRC] == C and published[Reject.REPEATED] == R
     assert published[Reject.WRONG_SEQUENCE] == ws
     assert last(tr.of(MsgType.CONTROLLER_STATUS)).frame.rejected_total == C + R + ws
-    # the reject-rate watchdog fired iff the sequence put reject_max rejects into its window
+    # the reject-rate watchdog fired iff the sequence put reject_max errors into the E2E window
     faults = set(cst["faults"].split("|"))
     assert ("REJECT_RATE" in faults) == reject_rate, (cst["faults"], reject_rate)
     assert "FEEDBACK_TIMEOUT" in faults  # the plant stopped first
     # no rejected frame was answered: every command answers a frame the receiver accepts,
     # and every accepted frame got its answer
     p = pair_commands(tr, accept=lambda r: id(r) in accepted)
-    assert not p.orphans and not p.skipped
-    assert len(p.pairs) == len(accepted) == int(cst["cycles"])
+    assert not p.orphans
+    assert len(p.skipped) == int(cst["superseded"]) + int(cst["stale"])
+    assert len(p.pairs) + len(p.skipped) == len(accepted) and len(p.pairs) == int(cst["cycles"])
 
 
 # ================================================================================ set point

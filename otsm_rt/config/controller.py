@@ -112,15 +112,23 @@ class LimitsConfig:
         return None
 
 
+SAFE_STATES = ("zero", "brake")
+
+
 @dataclass(frozen=True)
 class WatchdogConfig:
-    """When the controller gives up and goes to the safe state."""
+    """When the controller gives up and goes to the safe state (controller.yaml says why each
+    default is what it is)."""
 
-    feedback_timeout_periods: float = 3.0
+    feedback_timeout_periods: float = 10.0
+    max_feedback_age_periods: float = 2.0
+    stale_max: int = 3
     reject_window: int = 100
-    reject_max: int = 10
+    reject_max: int = 20
+    lost_max: int = 35
     status_rate_hz: float = 20.0
     bus_error_fault: bool = True
+    safe_state: str = "zero"
 
     def __post_init__(self) -> None:
         t = _num(self.feedback_timeout_periods, "feedback_timeout_periods")
@@ -128,12 +136,16 @@ class WatchdogConfig:
             _fail("feedback_timeout_periods",
                   f"must be >= 1 (feedback arrives once per period), got {t:g}")
         _set(self, "feedback_timeout_periods", t)
+        age = _positive(self.max_feedback_age_periods, "max_feedback_age_periods")
+        _set(self, "max_feedback_age_periods", age)
+        _set(self, "stale_max", _int(self.stale_max, "stale_max", lo=1))
         window = _int(self.reject_window, "reject_window", lo=1)
         _set(self, "reject_window", window)
         _set(self, "reject_max", _int(self.reject_max, "reject_max", lo=1, hi=window))
+        _set(self, "lost_max", _int(self.lost_max, "lost_max", lo=0))  # > window: never
         _set(self, "status_rate_hz", _positive(self.status_rate_hz, "status_rate_hz"))
         _set(self, "bus_error_fault", _bool(self.bus_error_fault, "bus_error_fault"))
-
+        _set(self, "safe_state", _choice(self.safe_state, "safe_state", SAFE_STATES))
 
 
 @dataclass(frozen=True)
@@ -180,3 +192,8 @@ class ControllerConfig:
     def feedback_timeout_s(self) -> float:
         """Feedback timeout in seconds (watchdog.feedback_timeout_periods x period)."""
         return self.watchdog.feedback_timeout_periods * self.period_s
+
+    @property
+    def max_feedback_age_s(self) -> float:
+        """Oldest feedback a command may be computed from, seconds."""
+        return self.watchdog.max_feedback_age_periods * self.period_s

@@ -79,6 +79,8 @@ PLANT_SCHEMA: Mapping[str, Any] = {
     "period_us": LEAF,
     "seed": LEAF,
     "command_timeout_periods": LEAF,
+    "arm_commands": LEAF,
+    "stale_command_periods": LEAF,
     "status_rate_hz": LEAF,
     "debug_frames": LEAF,
     "faults": _fields_schema(FaultConfig),
@@ -250,7 +252,8 @@ def _plant(d: Any, ctx: _Ctx, prefix: str) -> PlantConfig:
     kw: dict[str, Any] = {}
     _axis(m, ctx, prefix, kw)
     for k in ("mass", "force_bound", "integrator", "allow_unbounded_perturbation", "seed",
-              "command_timeout_periods", "status_rate_hz", "debug_frames"):
+              "command_timeout_periods", "arm_commands", "stale_command_periods",
+              "status_rate_hz", "debug_frames"):
         _take(m, k, kw)
     init_key = _join(prefix, "initial")
     init = _mapping(m.get("initial"), ctx, init_key)
@@ -596,6 +599,8 @@ def to_dict(cfg: Any) -> dict[str, Any]:
             "period_us": _period_us(cfg.period_s),
             "seed": cfg.seed,
             "command_timeout_periods": cfg.command_timeout_periods,
+            "arm_commands": cfg.arm_commands,
+            "stale_command_periods": cfg.stale_command_periods,
             "status_rate_hz": cfg.status_rate_hz,
             "debug_frames": cfg.debug_frames,
             "faults": _fields_dict(cfg.faults),

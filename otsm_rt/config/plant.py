@@ -205,6 +205,8 @@ class PlantConfig:
     period_s: float = DEFAULT_PERIOD_S
     seed: int | None = 0
     command_timeout_periods: float = 3.0
+    arm_commands: int = 3
+    stale_command_periods: float = 3.0
     status_rate_hz: float = 20.0
     debug_frames: bool = True
     faults: FaultConfig = field(default_factory=FaultConfig)
@@ -250,6 +252,12 @@ class PlantConfig:
             _fail("command_timeout_periods",
                   f"must be >= 1 (a command is due once per period), got {t:g}")
         _set(self, "command_timeout_periods", t)
+        _set(self, "arm_commands", _int(self.arm_commands, "arm_commands", lo=1))
+        age = _num(self.stale_command_periods, "stale_command_periods")
+        if age < 1.0:
+            _fail("stale_command_periods",
+                  f"must be >= 1 (an answer arrives one period after its sample), got {age:g}")
+        _set(self, "stale_command_periods", age)
         rate = _positive(self.status_rate_hz, "status_rate_hz")
         if rate > 1.0 / self.period_s:
             _fail("status_rate_hz",

@@ -350,9 +350,12 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
         configs = (ccfg, pcfg)
         if FEEDBACK_TIMEOUT_KEY in relaxed:
             extra_c = ["--set", "watchdog.feedback_timeout_periods="
-                       f"{ccfg.watchdog.feedback_timeout_periods!r}"]
+                       f"{ccfg.watchdog.feedback_timeout_periods!r}",
+                       "--set", "watchdog.max_feedback_age_periods="
+                       f"{ccfg.watchdog.max_feedback_age_periods!r}"]
         if COMMAND_TIMEOUT_KEY in relaxed:
-            extra_p = ["--set", f"command_timeout_periods={pcfg.command_timeout_periods!r}"]
+            extra_p = ["--set", f"command_timeout_periods={pcfg.command_timeout_periods!r}",
+                       "--set", f"stale_command_periods={pcfg.stale_command_periods!r}"]
     mcap = out / "run.mcap"
     py = sys.executable
     rt = ["--no-rt"] if args.no_rt else []

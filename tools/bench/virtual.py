@@ -77,14 +77,23 @@ def relax_timeouts(args: argparse.Namespace, ccfg: Any, pcfg: Any,
     want = RELAXED_TIMEOUT_S / ccfg.period_s
     have = ccfg.watchdog.feedback_timeout_periods
     if have < want and not _explicit(FEEDBACK_TIMEOUT_KEY, ctl_sets):
+        # the feedback age bound goes with it: a loop that wakes tens of ms late would find
+        # every frame stale (FEEDBACK_STALE) long before its feedback timeout
+        age = max(ccfg.watchdog.max_feedback_age_periods, want)
         ccfg = dataclasses.replace(ccfg, watchdog=dataclasses.replace(
-            ccfg.watchdog, feedback_timeout_periods=want))
-        relaxed[FEEDBACK_TIMEOUT_KEY] = {"configured": have, "used": want, "why": why}
+            ccfg.watchdog, feedback_timeout_periods=want, max_feedback_age_periods=age))
+        relaxed[FEEDBACK_TIMEOUT_KEY] = {"configured": have, "used": want, "why": why,
+                                         "max_feedback_age_periods": age}
     want = RELAXED_TIMEOUT_S / pcfg.period_s
     have = pcfg.command_timeout_periods
     if have < want and not _explicit(COMMAND_TIMEOUT_KEY, plant_sets):
-        pcfg = dataclasses.replace(pcfg, command_timeout_periods=want)
-        relaxed[COMMAND_TIMEOUT_KEY] = {"configured": have, "used": want, "why": why}
+        # the drive's stale-answer bound goes with it (16: off -- a 4-bit Answers counter
+        # cannot name an older sample), else a late answer on a slow host is refused
+        stale = max(pcfg.stale_command_periods, 16.0)
+        pcfg = dataclasses.replace(pcfg, command_timeout_periods=want,
+                                   stale_command_periods=stale)
+        relaxed[COMMAND_TIMEOUT_KEY] = {"configured": have, "used": want, "why": why,
+                                        "stale_command_periods": stale}
     return ccfg, pcfg, relaxed
 
 

@@ -37,6 +37,7 @@ TOPIC_SUFFIX: dict[MsgType, str] = {
     MsgType.EMULATOR_STATUS: "emulator_status",
     MsgType.EMULATOR_DEBUG: "emulator_debug",
     MsgType.EMULATOR_FAULTS: "emulator_faults",
+    MsgType.CONTROLLER_HEALTH: "controller_health",
 }
 SUFFIX_TYPE: dict[str, MsgType] = {v: k for k, v in TOPIC_SUFFIX.items()}
 
@@ -75,6 +76,8 @@ ENUM_FIELDS: dict[tuple[MsgType, str], type[Enum]] = {
     (MsgType.EMULATOR_STATUS, "state"): codec.EmuState,
     (MsgType.EMULATOR_STATUS, "flags"): getattr(codec, "EmuFlag", codec.Fault),
     (MsgType.EMULATOR_FAULTS, "kind"): codec.FaultKind,
+    (MsgType.CONTROLLER_HEALTH, "feedback_link"): codec.LinkState,
+    (MsgType.CONTROLLER_HEALTH, "host_link"): codec.LinkState,
 }
 _R = _regime_enum()
 if _R is not None:
