@@ -93,7 +93,8 @@ seed: 0
 # COMMAND_TIMEOUT bit set) until it has seen arm_commands fresh, in-sequence commands in a row.
 command_timeout_periods: 3.0
 
-# Commands in a row (integer >= 1) that re-arm the drive after a timeout (and at start): each
+# Commands in a row (integer >= 1) that re-arm the drive after a timeout (the first command
+# after start arms it at once): each
 # valid, fresh (see below), with the alive counter of the one before + 1. So after a stall
 # of the controller the drive waits for a steady stream again instead of acting on the first
 # frame that gets through. 3 costs 3 periods of zero force after each timeout.
