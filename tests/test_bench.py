@@ -739,7 +739,9 @@ def test_sigterm_stops_a_virtual_run_in_order(tmp_path: Path) -> None:
 # the point is the bench and its report, not the watchdog (tests/test_integration_vcan.py
 # tests that), so both timeouts are raised explicitly -- the bench's own --set path.
 CALM = ("--set", "controller.watchdog.feedback_timeout_periods=100",
-        "--set", "plant.command_timeout_periods=100")
+        "--set", "controller.watchdog.max_feedback_age_periods=100",
+        "--set", "plant.command_timeout_periods=100",
+        "--set", "plant.stale_command_periods=16")
 
 
 def _check_trace(mcap: Path, report: dict) -> None:

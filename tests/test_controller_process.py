@@ -46,7 +46,8 @@ CONFIG = REPO / "config" / "controller.yaml"
 NODE = 9
 M, U, DT = 0.1, 1.0, 1e-3
 # Lock-step plant: the loop's wall-clock timeout must not depend on this machine's speed.
-CALM = ["axis.node_id=9", "watchdog.feedback_timeout_periods=200"]
+CALM = ["axis.node_id=9", "watchdog.feedback_timeout_periods=200",
+        "watchdog.max_feedback_age_periods=200"]
 
 
 @pytest.fixture(autouse=True)
@@ -338,7 +339,8 @@ def test_sigterm_sends_the_safe_command_last(transport, notify):
 
 
 def test_feedback_loss_over_the_bus_latches_fault_and_keeps_sending_safe(transport, notify):
-    fast_timeout = ["axis.node_id=9", "watchdog.feedback_timeout_periods=50"]
+    fast_timeout = ["axis.node_id=9", "watchdog.feedback_timeout_periods=50",
+                    "watchdog.max_feedback_age_periods=50"]
     daemon, side = start_pair(transport, notify, overrides=fast_timeout)
     try:
         side.handshake()

@@ -63,7 +63,8 @@ REPO = Path(__file__).resolve().parent.parent
 NODE = 3
 #: Liveness guard for every command that waits (never a performance limit).
 GUARD = "20"
-CALM_CONTROLLER = [f"axis.node_id={NODE}", "watchdog.feedback_timeout_periods=200"]
+CALM_CONTROLLER = [f"axis.node_id={NODE}", "watchdog.feedback_timeout_periods=200",
+                   "watchdog.max_feedback_age_periods=200"]
 CALM_PLANT = [f"axis.node_id={NODE}", "command_timeout_periods=200"]
 
 
