@@ -63,7 +63,8 @@ REPO = Path(__file__).resolve().parent.parent
 NODE = 3
 #: Liveness guard for every command that waits (never a performance limit).
 GUARD = "20"
-CALM_CONTROLLER = [f"axis.node_id={NODE}", "watchdog.feedback_timeout_periods=200"]
+CALM_CONTROLLER = [f"axis.node_id={NODE}", "watchdog.feedback_timeout_periods=200",
+                   "watchdog.max_feedback_age_periods=200"]
 CALM_PLANT = [f"axis.node_id={NODE}", "command_timeout_periods=200"]
 
 
@@ -198,7 +199,7 @@ def test_command_done_is_the_controllers_lifecycle():
     assert text.startswith("CLEAR_FAULT refused: still FAULT (FEEDBACK_TIMEOUT)")
     assert "clear the fault first" in refusal(ControlCmd.ENABLE, st(State.FAULT, Fault.LIMIT))
     assert "rejected 2 frame(s)" in refusal(ControlCmd.ENABLE, st(State.INIT), 2)
-    assert fault_list(0) == [] and fault_list(0x7F) == [f.name for f in Fault]
+    assert fault_list(0) == [] and fault_list(0xFF) == [f.name for f in Fault]
 
 
 def test_position_hold_needs_an_unbroken_run_of_the_hold_time():
