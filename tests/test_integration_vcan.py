@@ -228,7 +228,11 @@ def test_trace_decodes_and_holds_every_encoder_command_pair(clean: CleanRun, fig
     figures("max_encoders_waiting", p.max_depth)
     # the only command that answers nothing new is the shutdown safe command, the last one
     assert p.repeats == [cmds[-1]] and cmds[-1].frame.safe
-    assert p.pairs[0][0] is enc[0], "the plant's first Encoder frame was not answered"
+    # the controller was listening before the plant's first frame: every frame before the one
+    # its first answer is to was queued behind a newer one at the first wake-up (drain to
+    # newest) and counted superseded, none went missing
+    first = next(i for i, e in enumerate(enc) if e is p.pairs[0][0])
+    assert all(id(e) in skipped for e in enc[:first]), "an early Encoder frame went missing"
     # every answer is active (ACTIVE from the first valid frame on, --auto-enable), answers
     # the frame just before it, and the counts agree with the controller's own
     assert all(not c.frame.safe for _, c in p.pairs)
