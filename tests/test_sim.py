@@ -9,13 +9,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import sys
 
 import numpy as np
 import pytest
 
-from otsm_rt.config import load_scenario
-from otsm_rt.regime import Regime
+from otsm_rt.config import list_scenarios, load_scenario
+from otsm_rt.regime import DEFAULT_HOLD_FACTOR, Regime, regime_series
 from otsm_tools.sim.engine import (
+    BACKEND_ENV,
     METRIC_KEYS,
     batch_metrics,
     metrics,
@@ -270,6 +273,27 @@ def test_other_laws_run_bounded(kind):
 
 
 # ------------------------------------------------------------------------------- batch
+def _numba_or_skip() -> None:
+    """The kernel's tests: skipped where numba is missing, a failure under CI=true (CI installs
+    ``.[all]``, which has the ``fast`` extra: both backends are tested there)."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail("CI=true and numba is not installed: the batch kernel is not tested")
+        pytest.skip("numba is not installed (pip install 'otsm-rt[fast]')")
+
+
+@pytest.fixture(params=["auto", "numpy"])
+def sim_backend(request, monkeypatch):
+    """A batch test runs twice: ``auto`` (the compiled kernel wherever it covers the scenario)
+    and the numpy fallback, forced by the environment variable as a user would."""
+    if request.param == "auto":
+        _numba_or_skip()
+    monkeypatch.setenv(BACKEND_ENV, request.param)
+    return request.param
+
+
 def _compare(batch, i, r, exact=True):
     tr = batch.trajectory(i)
     for k in ("x", "v", "s", "u", "u_applied", "xi", "x1", "x2", "x1_meas", "x2_meas"):
@@ -285,6 +309,7 @@ def _compare(batch, i, r, exact=True):
 
 
 @pytest.mark.parametrize("name", ["none", "harmonic", "binary", "friction"])
+@pytest.mark.usefixtures("sim_backend")
 def test_batch_alpha_sweep_agrees_with_scalar(name):
     sc = scenario(name)
     alphas = [0.3, 0.5, 0.6, 1.0]
@@ -315,6 +340,7 @@ def test_batch_alpha_sweep_agrees_with_scalar(name):
         ("controller.force_bound=1.5",),
     ],
 )
+@pytest.mark.usefixtures("sim_backend")
 def test_batch_initial_state_sweep_agrees_with_scalar(extra):
     sc = scenario("none", *extra)
     x0 = np.array([-1.5, -0.2, 0.0, 0.7])
@@ -333,6 +359,7 @@ def test_batch_initial_state_sweep_agrees_with_scalar(extra):
         assert bm[i]["x0"] == x0[i] and bm[i]["v0"] == v0[i]
 
 
+@pytest.mark.usefixtures("sim_backend")
 def test_batch_without_recording_has_the_same_metrics():
     sc = scenario("binary")
     a = batch_metrics(simulate_batch(sc, alphas=[0.4, 0.6, 0.9], record=True))
@@ -343,6 +370,7 @@ def test_batch_without_recording_has_the_same_metrics():
 
 
 @pytest.mark.parametrize("name", ["none", "friction", "binary"])
+@pytest.mark.usefixtures("sim_backend")
 def test_without_regime_tracking_only_the_regime_is_missing(name):
     sc = scenario(name)
     full = metrics(simulate(sc))
@@ -370,3 +398,172 @@ def test_batch_input_validation():
         simulate_batch(scenario("none", "controller.law.kind=tsm"), alphas=[0.5])
     with pytest.raises(ValueError, match="finite"):
         simulate_batch(sc, x0=[np.nan])
+
+
+# ------------------------------------------------------------- batch backends: kernel, numpy
+BACKENDS = ["numba", "numpy"]
+# a sample of starts: both sides of the origin, at rest and moving, the origin itself (s = 0)
+SAMPLE_X0 = np.array([-1.7, -1.0, -0.35, 0.0, 0.0, 0.6, 1.3])
+SAMPLE_V0 = np.array([0.0, 0.0, 0.4, 0.0, -0.3, -0.5, 0.0])
+STATES = ("x", "v", "s", "u", "u_applied", "xi", "x1", "x2", "x1_meas", "x2_meas")
+
+
+def _friction(sc) -> bool:
+    """Dahl friction calls exp, which each path takes from elsewhere (libm, numpy, the kernel's
+    own): the states then agree within 1e-12, not bit for bit."""
+    return any(type(p).__name__ == "FrictionConfig" for p in sc.plant.perturbations)
+
+
+def _assert_states(a, b, exact: bool, what: str) -> None:
+    if exact:
+        np.testing.assert_array_equal(a, b, err_msg=what)
+    else:
+        np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-12, err_msg=what)
+
+
+def _started(sc, x0: float, v0: float):
+    return dataclasses.replace(sc, plant=dataclasses.replace(
+        sc.plant, initial_position=float(x0), initial_velocity=float(v0)))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", list_scenarios())
+def test_each_backend_equals_the_per_step_loop_on_every_shipped_scenario(name, backend):
+    """Same regime at every step, same settling time and metrics, states within 1e-12 (bit
+    for bit without friction) as the per-step loop the daemon's objects run."""
+    if backend == "numba":
+        _numba_or_skip()
+    sc = scenario(name)
+    b = simulate_batch(sc, x0=SAMPLE_X0, v0=SAMPLE_V0, backend=backend)
+    assert b.backend == backend
+    exact = not _friction(sc)
+    bm = batch_metrics(b)
+    for i in range(b.n):
+        r = simulate(_started(sc, SAMPLE_X0[i], SAMPLE_V0[i]))
+        tr = b.trajectory(i)
+        np.testing.assert_array_equal(tr.regime, r.regime, err_msg=f"{name} trajectory {i}")
+        for k in STATES:
+            _assert_states(getattr(tr, k), getattr(r, k), exact, f"{name} trajectory {i}: {k}")
+        m = metrics(r)
+        assert bm[i]["final_abs_x1"] == pytest.approx(m.pop("final_abs_x1"), rel=0, abs=1e-12)
+        assert {k: bm[i][k] for k in m} == m
+    assert {m["regime"] for m in bm} >= {"sliding" if "alpha03" not in name else "twisting"}
+
+
+@pytest.mark.parametrize("name", list_scenarios())
+def test_the_kernel_and_the_numpy_fallback_agree_on_a_large_batch(name):
+    """The two backends on the same 1,500 trajectories (an alpha sweep crossed with starts):
+    the whole regime history, settling, switches, metrics; on 48 of them every recorded state."""
+    _numba_or_skip()
+    sc = scenario(name)
+    n = 1500
+    rng = np.random.default_rng(7)
+    kw = {"alphas": np.linspace(0.1, 1.0, n), "x0": rng.uniform(-2.0, 2.0, n),
+          "v0": rng.uniform(-1.0, 1.0, n) * (rng.random(n) < 0.5)}
+    fast = simulate_batch(sc, record=False, backend="numba", **kw)
+    slow = simulate_batch(sc, record=False, backend="numpy", **kw)
+    assert (fast.backend, slow.backend) == ("numba", "numpy")
+    np.testing.assert_array_equal(fast.regime, slow.regime)
+    assert len(np.unique(fast.regime)) == 4  # every regime occurs: a meaningful comparison
+    np.testing.assert_array_equal(fast.last_outside, slow.last_outside)
+    np.testing.assert_array_equal(fast.switches, slow.switches)
+    np.testing.assert_array_equal(fast.max_abs_u, slow.max_abs_u)
+    exact = not _friction(sc)
+    _assert_states(fast.final_abs_x1, slow.final_abs_x1, exact, "final_abs_x1")
+    fm, sm = batch_metrics(fast), batch_metrics(slow)
+    for a, b in zip(fm, sm, strict=True):
+        assert a.pop("final_abs_x1") == pytest.approx(b.pop("final_abs_x1"), rel=0, abs=1e-12)
+    assert fm == sm
+    few = {k: v[::32] for k, v in kw.items()}
+    fast = simulate_batch(sc, backend="numba", **few)
+    slow = simulate_batch(sc, backend="numpy", **few)
+    for k in STATES:
+        _assert_states(fast.arrays[k], slow.arrays[k], exact, k)
+    np.testing.assert_array_equal(fast.regime, slow.regime)
+
+
+@pytest.mark.parametrize("s_floor", [0.0, 1e-3])
+@pytest.mark.parametrize("relay", [True, False])
+def test_the_kernel_tracker_matches_the_scalar_tracker_sample_for_sample(relay, s_floor):
+    """The kernel's regime tracker on arbitrary s (exact zeros, NaN) and u, not only on what
+    a simulation produces: the same regime as RegimeTracker at every sample."""
+    _numba_or_skip()
+    from test_laws import _random_walks
+
+    from otsm_tools.sim import kernels
+
+    s = _random_walks(3, 24, 1500)
+    u = -np.nan_to_num(np.sign(s), nan=0.0)
+    if not relay:  # a u that does not follow s exactly (like bang-bang on its curve)
+        rng = np.random.default_rng(13)
+        flip = rng.random(s.shape) < 0.05
+        u[flip] = rng.choice([-1.0, 0.0, 1.0], size=flip.sum())
+    window = 37
+    codes = np.array([Regime.UNKNOWN, Regime.REACHING, Regime.SLIDING, Regime.TWISTING],
+                     dtype=np.int8)
+    got = kernels.tracker_series(np.ascontiguousarray(s.T), np.ascontiguousarray(u.T, np.int64),
+                                 window, DEFAULT_HOLD_FACTOR, s_floor, codes)
+    for i in range(s.shape[0]):
+        want = regime_series(s[i], u[i], window=window, s_floor=s_floor)
+        np.testing.assert_array_equal(got[:, i], want, err_msg=f"trajectory {i}")
+    assert len(set(got.ravel().tolist())) == 4
+
+
+def test_the_kernels_exp_is_within_one_ulp_of_libm():
+    _numba_or_skip()
+    from otsm_tools.sim.kernels import exp_neg
+
+    rng = np.random.default_rng(5)
+    xs = np.concatenate([-rng.random(2000) * 50.0, -rng.random(300) * 1e-6,
+                         -rng.random(300) * 700.0, [-0.5 * math.log(2), -math.log(2), -1e-300]])
+    for x in xs.tolist():
+        want = math.exp(x)
+        assert abs(exp_neg(x) - want) <= math.ulp(want), x
+    assert exp_neg(-0.0) == 1.0 and exp_neg(0.0) == 1.0  # dx = 0 leaves the friction force as is
+    assert exp_neg(-700.5) == 0.0 and exp_neg(-math.inf) == 0.0 and exp_neg(-1e300) == 0.0
+    assert math.isnan(exp_neg(math.nan))
+
+
+def test_backend_choice(monkeypatch):
+    sc = scenario("none")
+    monkeypatch.delenv(BACKEND_ENV, raising=False)
+    assert simulate_batch(sc, x0=[0.5], backend="numpy").backend == "numpy"
+    with pytest.raises(ValueError, match="backend must be one of"):
+        simulate_batch(sc, x0=[0.5], backend="fortran")
+    monkeypatch.setenv(BACKEND_ENV, "numpy")
+    assert simulate_batch(sc, x0=[0.5]).backend == "numpy"
+    monkeypatch.setenv(BACKEND_ENV, "gpu")
+    with pytest.raises(ValueError, match=BACKEND_ENV):
+        simulate_batch(sc, x0=[0.5])
+    monkeypatch.delenv(BACKEND_ENV)
+    # what the kernel does not cover runs on numpy under auto, and is refused when asked for
+    for overrides, why in (
+        (("controller.law.kind=tsm", "controller.law.beta=4.0"), "law 'tsm'"),
+        (("plant.encoder.position_noise=1e-4",), "noise"),
+    ):
+        other = scenario("none", *overrides)
+        assert simulate_batch(other, x0=[0.5]).backend == "numpy"
+        with pytest.raises(ValueError, match=why):
+            simulate_batch(other, x0=[0.5], backend="numba")
+    # without numba: auto falls back, an explicit request says how to install it
+    monkeypatch.setitem(sys.modules, "numba", None)
+    assert simulate_batch(sc, x0=[0.5]).backend == "numpy"
+    with pytest.raises(ValueError, match=r"otsm-rt\[fast\]"):
+        simulate_batch(sc, x0=[0.5], backend="numba")
+
+
+def test_auto_picks_the_kernel_where_numba_is_installed(monkeypatch):
+    _numba_or_skip()
+    monkeypatch.delenv(BACKEND_ENV, raising=False)
+    assert simulate_batch(scenario("friction"), x0=[0.5]).backend == "numba"
+
+
+def test_the_simulator_imports_numba_only_when_a_batch_runs():
+    """The kernel's import (numba, ~0.3 s) is paid by the first batch, not by every process
+    that imports the simulator or its CLI."""
+    from test_layers import modules_after
+
+    mods = modules_after("import otsm_tools.sim.engine, otsm_tools.sim.cli")
+    assert "otsm_tools.sim.engine" in mods
+    assert not {m for m in mods if m.split(".")[0] in ("numba", "llvmlite")}
+    assert "otsm_tools.sim.kernels" not in mods

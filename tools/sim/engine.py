@@ -18,8 +18,10 @@ The command computed from sample k acts on tick k (no transport delay: the ideal
 sampled-data loop of the paper; the bus latency is what ``otsm-bench`` measures).
 
 :func:`simulate_batch` runs N trajectories (an alpha sweep and/or a set of initial states) with
-numpy, same semantics: bit-identical plant and law arithmetic, the same perturbation realisation
-for every trajectory (Dahl friction state per trajectory), and :class:`RegimeTrackerBatch`.
+the same semantics: bit-identical plant and law arithmetic, the same perturbation realisation
+for every trajectory (Dahl friction state per trajectory), and :class:`RegimeTrackerBatch`'s
+classification.  It has two backends with the same results: a compiled kernel
+(:mod:`otsm_tools.sim.kernels`, numba, the ``fast`` extra) and the numpy loop it falls back to.
 """
 
 from __future__ import annotations
@@ -31,11 +33,17 @@ from typing import Any
 
 import numpy as np
 
-from otsm_rt.laws import Law, OtsmLaw, make_law
+from otsm_rt.laws import BangBangLaw, Law, OtsmLaw, make_law
 from otsm_rt.reference import Reference
 from otsm_rt.regime import DEFAULT_REGIME_WINDOW, Regime, RegimeTracker, RegimeTrackerBatch
 from plant_emulator.encoder import Encoder
-from plant_emulator.perturbations import build_perturbation
+from plant_emulator.perturbations import (
+    Constant,
+    DahlFrictionBatch,
+    Harmonic,
+    RandomBinary,
+    build_perturbation,
+)
 from plant_emulator.plant import Plant, PlantBatch, clamp_force
 
 __all__ = [
@@ -319,6 +327,7 @@ class BatchResult:
     regime: np.ndarray | None
     perturbation: str = ""
     arrays: dict[str, np.ndarray] | None = None
+    backend: str = "numpy"  # which loop ran: "numba" (the compiled kernel) or "numpy"
 
     @property
     def n(self) -> int:
@@ -363,6 +372,16 @@ def _as_1d(v: Any, name: str) -> np.ndarray:
     return a
 
 
+BACKENDS = ("auto", "numba", "numpy")
+"""``simulate_batch(backend=...)``: ``numba`` is the compiled kernel (:mod:`.kernels`, the
+``fast`` extra), ``numpy`` the vectorised loop it falls back to, ``auto`` the kernel where
+numba is installed and the scenario is one it covers, else numpy."""
+
+BACKEND_ENV = "OTSM_SIM_BACKEND"
+"""Environment variable read when ``backend`` is not given (e.g. ``numpy`` to force the
+fallback in a whole run); unset means ``auto``."""
+
+
 def simulate_batch(
     scenario: Any,
     *,
@@ -374,6 +393,7 @@ def simulate_batch(
     record: bool = True,
     regime: bool = True,
     regime_window: int = DEFAULT_REGIME_WINDOW,
+    backend: str | None = None,
 ) -> BatchResult:
     """Run N trajectories of ``scenario`` at once.
 
@@ -383,7 +403,10 @@ def simulate_batch(
     ``record=False`` keeps only the streaming metrics and the regime series (one byte per
     trajectory and sample, 30 MB for 10,000 x 3,000), which is what a big sweep can afford;
     ``record=True`` adds ten float64 arrays of that shape.  ``regime=False`` skips the regime
-    tracker (about half of the per-step work) when only settling figures are needed.
+    tracker when only settling figures are needed.  ``backend`` is one of :data:`BACKENDS`
+    (default: :data:`BACKEND_ENV`, else ``auto``); both compute the same regimes, switches,
+    settling times and bit-identical states (Dahl friction excepted: each calls its own
+    ``exp``, within 1 ulp); :attr:`BatchResult.backend` says which one ran.
     """
     c, p = scenario.controller, scenario.plant
     dt, n_steps = _steps(scenario, duration_s)
@@ -412,17 +435,87 @@ def simulate_batch(
     x0_arr = np.broadcast_to(parts["x0"], (n,)).copy()
     v0_arr = np.broadcast_to(parts["v0"], (n,)).copy()
 
-    plant = PlantBatch(p.mass, p.force_bound, x0_arr, v0_arr, p.integrator)
-    pert = build_perturbation(p.perturbations, p.seed).batch(n)
-    enc = Encoder.from_config(p.encoder, p.seed).batch(n)
+    run = _Run(
+        law=law,
+        plant=PlantBatch(p.mass, p.force_bound, x0_arr, v0_arr, p.integrator),
+        pert=build_perturbation(p.perturbations, p.seed).batch(n),
+        enc=Encoder.from_config(p.encoder, p.seed).batch(n),
+        tracker=RegimeTrackerBatch(n, regime_window),
+        ref=Reference(c.setpoint.position, c.setpoint.velocity),
+        u_eff=min(law.force_bound, float(p.force_bound)),
+        dt=dt,
+        n_steps=n_steps,
+        tol=float(tol),
+        record=record,
+        regime=regime,
+    )
+    run.ref.run(0.0)  # as in simulate()
+    which = _backend(backend, run)
+    out = _batch_kernel(run) if which == "numba" else _batch_numpy(run)
+    x_ref_at, v_ref = run.ref.at, run.ref.velocity
+    return BatchResult(
+        scenario=scenario.name,
+        law=law.kind,
+        dt=dt,
+        steps=n_steps,
+        tol=float(tol),
+        mass=p.mass,
+        force_bound=p.force_bound,
+        alpha=alpha_arr,
+        x0=x0_arr,
+        v0=v0_arr,
+        x1_0=x0_arr - x_ref_at(0.0),
+        x2_0=v0_arr - v_ref,
+        last_outside=out.last_outside.astype(np.int64),
+        switches=out.switches.astype(np.int64),
+        max_abs_u=np.where(out.any_u, law.force_bound, 0.0),
+        final_abs_x1=np.abs(run.plant.x - x_ref_at(n_steps * dt)),
+        regime=out.regime,
+        perturbation=run.pert.name,
+        arrays=out.arrays,
+        backend=which,
+    )
+
+
+@dataclass
+class _Run:
+    """One batch run's objects, shared by the two backends (the plant's state is the output)."""
+
+    law: Law
+    plant: PlantBatch
+    pert: Any
+    enc: Any
+    tracker: RegimeTrackerBatch
+    ref: Reference
+    u_eff: float  # clamp(+-U_ctrl) == +-min(U_ctrl, U_plant)
+    dt: float
+    n_steps: int
+    tol: float
+    record: bool
+    regime: bool
+
+
+@dataclass
+class _Out:
+    last_outside: np.ndarray  # last sample with |x1| >= tol (NaN counts), -1: none
+    switches: np.ndarray
+    any_u: np.ndarray
+    regime: np.ndarray | None
+    arrays: dict[str, np.ndarray] | None
+
+
+_RECORDED = ("x", "v", "x1", "x2", "x1_meas", "x2_meas", "s", "u", "u_applied", "xi")
+
+
+def _batch_numpy(run: _Run) -> _Out:
+    """The vectorised loop: one numpy pass per operation over the N trajectories per tick."""
+    law, plant, pert, enc, tracker = run.law, run.plant, run.pert, run.enc, run.tracker
+    n, n_steps, dt, tol = plant.n, run.n_steps, run.dt, run.tol
     ideal_enc = enc.ideal
-    tracker = RegimeTrackerBatch(n, regime_window)
-    ref = Reference(c.setpoint.position, c.setpoint.velocity)
-    ref.run(0.0)  # as in simulate()
-    x_ref_at, v_ref = ref.at, ref.velocity
+    x_ref_at, v_ref = run.ref.at, run.ref.velocity
 
     # regime history (one byte per trajectory and sample); the other metrics stream
-    hist = np.empty((n_steps + 1, n), dtype=np.int8) if regime else None
+    hist = np.empty((n_steps + 1, n), dtype=np.int8) if run.regime else None
     u_last = np.zeros(n, dtype=np.int8)  # switch counting without the tracker
     t8 = np.empty(n, dtype=np.int8)
     swb = np.empty(n, dtype=bool)
@@ -432,11 +525,8 @@ def simulate_batch(
     sw16 = np.zeros(n, dtype=np.int16)
     any_u = np.zeros(n, dtype=bool)
     rec: dict[str, np.ndarray] | None = None
-    if record:
-        rec = {
-            k: np.empty((n_steps + 1, n))
-            for k in ("x", "v", "x1", "x2", "x1_meas", "x2_meas", "s", "u", "u_applied", "xi")
-        }
+    if run.record:
+        rec = {k: np.empty((n_steps + 1, n)) for k in _RECORDED}
     s = np.empty(n)
     scratch = np.empty(n)
     x1m_buf = np.empty(n)
@@ -449,7 +539,7 @@ def simulate_batch(
     neg = np.empty(n, dtype=bool)
     xi_full = np.empty(n)
     u_ctrl = law.force_bound
-    u_eff = min(u_ctrl, float(p.force_bound))  # clamp(+-U_ctrl) == +-min(U_ctrl, U_plant)
+    u_eff = run.u_eff
     relay = law.kind != "bang_bang"  # u = -U sign(s) exactly (bang-bang differs on s = 0)
     signs = RegimeTrackerBatch.signs
     surface_into = law.surface_into
@@ -519,33 +609,152 @@ def simulate_batch(
         if k < n_steps:
             plant.step_trusted(w, xi, dt, negated=True)
     switches += sw16
-    last_out = np.where(ever_out, n_steps - since_out, -1)
-    max_u = np.where(any_u, u_ctrl, 0.0)
-    final_x1 = np.abs(x - x_ref_at(n_steps * dt))
     arrays = None
     if rec is not None:
         arrays = {k: np.ascontiguousarray(a.T) for k, a in rec.items()}
-    return BatchResult(
-        scenario=scenario.name,
-        law=law.kind,
-        dt=dt,
-        steps=n_steps,
-        tol=float(tol),
-        mass=p.mass,
-        force_bound=p.force_bound,
-        alpha=alpha_arr,
-        x0=x0_arr,
-        v0=v0_arr,
-        x1_0=x0_arr - x_ref_at(0.0),
-        x2_0=v0_arr - v_ref,
-        last_outside=last_out.astype(np.int64),
-        switches=switches.astype(np.int64),
-        max_abs_u=max_u,
-        final_abs_x1=final_x1,
+    return _Out(
+        last_outside=np.where(ever_out, n_steps - since_out, -1),
+        switches=switches,
+        any_u=any_u,
         regime=hist,
-        perturbation=pert.name,
         arrays=arrays,
     )
+
+
+def _backend(backend: str | None, run: _Run) -> str:
+    """The backend that runs: the requested one, or for ``auto`` the kernel where it can."""
+    import os
+
+    want = backend if backend is not None else (os.environ.get(BACKEND_ENV) or "auto")
+    if want not in BACKENDS:
+        src = "backend" if backend is not None else BACKEND_ENV
+        raise ValueError(f"{src} must be one of {', '.join(BACKENDS)}, got {want!r}")
+    if want == "numpy":
+        return "numpy"
+    why = _kernel_unsupported(run)
+    if why is None:
+        try:
+            import numba  # noqa: F401
+        except ImportError:
+            why = "numba is not installed (pip install 'otsm-rt[fast]')"
+    if why is None:
+        return "numba"
+    if want == "numba":
+        raise ValueError(f"backend numba: {why}")
+    return "numpy"
+
+
+def _split_perturbation(pert: Any) -> tuple[list[Any], Any, list[Any]] | None:
+    """``(time-only terms before, the Dahl friction term or None, time-only terms after)``,
+    or None if the sum is not of that form (two friction terms, an unknown model)."""
+    pre: list[Any] = []
+    post: list[Any] = []
+    fric = None
+    for term in pert.terms:
+        if isinstance(term, DahlFrictionBatch):
+            if fric is not None:
+                return None
+            fric = term
+        elif isinstance(term, _TIME_ONLY):
+            (pre if fric is None else post).append(term)
+        else:
+            return None
+    return pre, fric, post
+
+
+def _kernel_unsupported(run: _Run) -> str | None:
+    """Why the kernel cannot run this batch (None: it can)."""
+    if not isinstance(run.law, (OtsmLaw, BangBangLaw)):
+        return f"law {run.law.kind!r} (the kernel covers otsm and bang_bang)"
+    if run.enc.position_noise > 0.0 or run.enc.velocity_noise > 0.0:
+        return "encoder noise (the kernel covers noise-free encoders)"
+    if _split_perturbation(run.pert) is None:
+        return f"perturbation {run.pert.name!r} (the kernel covers time-only terms and one friction)"
+    return None
+
+
+def _batch_kernel(run: _Run) -> _Out:
+    """The compiled kernel (:func:`.kernels.run`) on the same objects' parameters; the
+    time-only inputs (reference, time-only perturbation terms) are tabulated per tick here by
+    the same Python objects the numpy path calls."""
+    from otsm_tools.sim import kernels
+
+    law, plant, enc, tracker = run.law, run.plant, run.enc, run.tracker
+    n, n_steps, dt = plant.n, run.n_steps, run.dt
+    split = _split_perturbation(run.pert)
+    assert split is not None
+    pre, fric, post = split
+    ts = [k * dt for k in range(n_steps + 1)]
+    x_ref = np.array([run.ref.at(t) for t in ts])
+    xi_pre = np.zeros(n_steps + 1)
+    xi_post = np.zeros((len(post), n_steps + 1))
+    for k, t in enumerate(ts):
+        total = 0.0  # PerturbationSum.step's additions, in its order
+        for term in pre:
+            total = total + term.step(t, 0.0, 0.0, dt)
+        xi_pre[k] = total
+        for j, term in enumerate(post):
+            xi_post[j, k] = term.step(t, 0.0, 0.0, dt)
+    enc_beta = 0.0
+    if enc.velocity == "filtered":
+        enc_beta = -math.expm1(-dt / enc.filter_tau_s)
+    hist = np.empty((n_steps + 1, n) if run.regime else (0, 0), dtype=np.int8)
+    rec = np.empty((len(_RECORDED), n_steps + 1, n) if run.record else (0, 0, 0))
+    codes = np.array(
+        [Regime.UNKNOWN, Regime.REACHING, Regime.SLIDING, Regime.TWISTING], dtype=np.int8
+    )
+    last_out = np.empty(n, dtype=np.int64)
+    switches = np.empty(n, dtype=np.int64)
+    any_u = np.empty(n, dtype=bool)
+    kernels.run(
+        plant.x,
+        plant.v,
+        np.array(np.broadcast_to(law._c, (n,)), dtype=float),  # a writable copy: one signature
+        law.kind == "bang_bang",
+        float(law.force_bound),
+        float(run.u_eff),
+        x_ref,
+        float(run.ref.velocity),
+        xi_pre,
+        xi_post,
+        fric is not None,
+        0.0 if fric is None else float(fric.coulomb),
+        0.0 if fric is None else float(fric._k),
+        0.0 if fric is None else float(fric.f0),
+        0.0 if enc.counts_per_unit is None else float(enc.counts_per_unit),
+        kernels.ENCODER_VELOCITY[enc.velocity],
+        float(enc_beta),
+        plant.integrator == "zoh",
+        float(plant._inv_m),
+        float(dt),
+        float(run.tol),
+        run.regime,
+        int(tracker.window),
+        float(tracker.hold_factor),
+        float(tracker.s_floor),
+        codes,
+        hist,
+        run.record,
+        rec,
+        last_out,
+        switches,
+        any_u,
+    )
+    return _Out(
+        last_outside=last_out,
+        switches=switches,
+        any_u=any_u,
+        regime=hist if run.regime else None,
+        arrays=(
+            {k: np.ascontiguousarray(a.T) for k, a in zip(_RECORDED, rec, strict=True)}
+            if run.record
+            else None
+        ),
+    )
+
+
+_TIME_ONLY = (Harmonic, Constant, RandomBinary)
+"""Perturbation models whose batch copy is one shared function of time (a float per tick)."""
 
 
 def batch_metrics(batch: BatchResult) -> list[dict[str, Any]]:
