@@ -426,14 +426,29 @@ def _started(sc, x0: float, v0: float):
         sc.plant, initial_position=float(x0), initial_velocity=float(v0)))
 
 
+# every shipped scenario, and what else the kernel covers: time-only terms after the friction
+# term, the encoder's quantisation and difference velocity, the bang-bang law, the exact
+# integrator, a moving set point
+CASES = {name: (name, ()) for name in list_scenarios()} | {
+    "friction+harmonic+constant+difference_encoder": ("friction", (
+        "plant.perturbation.harmonic.amplitude=0.2", "plant.perturbation.harmonic.omega=15",
+        "plant.perturbation.constant.value=0.1", "plant.encoder.counts_per_unit=5000",
+        "plant.encoder.velocity=difference")),
+    "binary+bang_bang+zoh+setpoint": ("binary", (
+        "controller.law.kind=bang_bang", "plant.integrator=zoh",
+        "controller.setpoint.position=0.3", "controller.setpoint.velocity=-0.05")),
+}
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("name", list_scenarios())
-def test_each_backend_equals_the_per_step_loop_on_every_shipped_scenario(name, backend):
+@pytest.mark.parametrize("case", list(CASES))
+def test_each_backend_equals_the_per_step_loop(case, backend):
     """Same regime at every step, same settling time and metrics, states within 1e-12 (bit
     for bit without friction) as the per-step loop the daemon's objects run."""
     if backend == "numba":
         _numba_or_skip()
-    sc = scenario(name)
+    name, overrides = CASES[case]
+    sc = scenario(name, *overrides)
     b = simulate_batch(sc, x0=SAMPLE_X0, v0=SAMPLE_V0, backend=backend)
     assert b.backend == backend
     exact = not _friction(sc)
@@ -447,7 +462,8 @@ def test_each_backend_equals_the_per_step_loop_on_every_shipped_scenario(name, b
         m = metrics(r)
         assert bm[i]["final_abs_x1"] == pytest.approx(m.pop("final_abs_x1"), rel=0, abs=1e-12)
         assert {k: bm[i][k] for k in m} == m
-    assert {m["regime"] for m in bm} >= {"sliding" if "alpha03" not in name else "twisting"}
+    if not overrides:
+        assert {m["regime"] for m in bm} >= {"sliding" if "alpha03" not in name else "twisting"}
 
 
 @pytest.mark.parametrize("name", list_scenarios())

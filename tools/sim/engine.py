@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -623,8 +624,6 @@ def _batch_numpy(run: _Run) -> _Out:
 
 def _backend(backend: str | None, run: _Run) -> str:
     """The backend that runs: the requested one, or for ``auto`` the kernel where it can."""
-    import os
-
     want = backend if backend is not None else (os.environ.get(BACKEND_ENV) or "auto")
     if want not in BACKENDS:
         src = "backend" if backend is not None else BACKEND_ENV
@@ -634,14 +633,22 @@ def _backend(backend: str | None, run: _Run) -> str:
     why = _kernel_unsupported(run)
     if why is None:
         try:
-            import numba  # noqa: F401
+            import numba  # noqa: F401  (first: a stale kernels module must not hide its absence)
+
+            from otsm_tools.sim import kernels  # noqa: F401  (imports numba, compiles nothing)
         except ImportError:
             why = "numba is not installed (pip install 'otsm-rt[fast]')"
+        except RuntimeError as e:  # numba found no writable directory for its cache
+            why = f"numba cannot cache the kernel: {e}"
     if why is None:
         return "numba"
     if want == "numba":
         raise ValueError(f"backend numba: {why}")
     return "numpy"
+
+
+_TIME_ONLY = (Harmonic, Constant, RandomBinary)
+"""Perturbation models whose batch copy is one shared function of time (a float per tick)."""
 
 
 def _split_perturbation(pert: Any) -> tuple[list[Any], Any, list[Any]] | None:
@@ -706,6 +713,7 @@ def _batch_kernel(run: _Run) -> _Out:
     last_out = np.empty(n, dtype=np.int64)
     switches = np.empty(n, dtype=np.int64)
     any_u = np.empty(n, dtype=bool)
+    # the coefficients are the objects' own (law._c, fric._k, plant._inv_m): the numpy path's bits
     kernels.run(
         plant.x,
         plant.v,
@@ -751,10 +759,6 @@ def _batch_kernel(run: _Run) -> _Out:
             else None
         ),
     )
-
-
-_TIME_ONLY = (Harmonic, Constant, RandomBinary)
-"""Perturbation models whose batch copy is one shared function of time (a float per tick)."""
 
 
 def batch_metrics(batch: BatchResult) -> list[dict[str, Any]]:
