@@ -104,9 +104,11 @@ def test_controller_sigstop_sends_no_active_command_from_a_stale_frame(tmp_path,
             b.start()
             b.run_for(1.5)
             pid = b.controller.proc.pid
+            t_stop = time.time_ns()  # the capture's kernel timestamps are on this clock
             b.controller.proc.send_signal(signal.SIGSTOP)
             time.sleep(0.2)
             b.controller.proc.send_signal(signal.SIGCONT)
+            t_cont = time.time_ns()
             b.run_for(1.0)
             assert b.stop(b.controller) == 0, b.controller.log_tail()
             assert b.stop(b.plant) == 0
@@ -116,10 +118,17 @@ def test_controller_sigstop_sends_no_active_command_from_a_stale_frame(tmp_path,
         rows = cap.stop()
     bad, n = stale_active_commands(rows, max_age)
     figures("sigstop_active_commands_from_stale_frames", (bad, n))
-    assert pid and n > 1000
+    # the capture saw the loop answer before the stall and after it (no count of frames: the
+    # guest's CPU decides how many fit in the run)
+    active = [t for t, f in decoded(rows, MsgType.FORCE_COMMAND) if not f.safe]
+    assert pid and n == len(active)
+    assert any(t < t_stop for t in active) and any(t > t_cont for t in active), (n, t_stop, t_cont)
     assert bad == 0, f"{bad} active commands answered frames older than {max_age * 1e3} ms"
-    # the loop saw its own stall and resumed with one fresh answer, not a burst
-    assert int(cst["overruns"]) >= 1 and int(cst["superseded"]) >= 100, cst
+    # the loop saw its own stall and, resuming, answered the newest frame and dropped the ones
+    # queued behind it (how many queued is the guest's business: at least one)
+    queued = sum(1 for t, _ in decoded(rows, MsgType.ENCODER) if t_stop < t < t_cont)
+    assert int(cst["overruns"]) >= 1, cst
+    assert queued < 2 or int(cst["superseded"]) + int(cst["stale"]) >= 1, (queued, cst)
     assert cst["faults"] == "none", cst
 
 
@@ -154,7 +163,11 @@ def test_five_percent_crc_and_ten_percent_drops_ride_through(tmp_path, figures):
         cst, pst = stats(b.controller), stats(b.plant)
     assert cst["faults"] == "none", cst
     assert cst["feedback_link"] == "VALID", cst
-    assert int(pst["injected_corrupt_crc"]) > 50 and int(pst["injected_drop"]) > 100, pst
+    # the faults were really injected at their rates (binomial lower bounds, > 4 sigma below
+    # the mean for any run length the guest manages; no frame count is assumed)
+    ticks = int(pst["ticks"])
+    assert int(pst["injected_corrupt_crc"]) >= 0.02 * ticks > 0, pst
+    assert int(pst["injected_drop"]) >= 0.05 * ticks, pst
     status = [r.frame for r in tr.of(MsgType.CONTROLLER_STATUS)]
     assert status[-1].state.name == "STOPPED"
     assert all(f.state.name == "ACTIVE" for f in status[-20:-1])  # ACTIVE to the stop
