@@ -25,6 +25,8 @@ __all__ = [
     "regime_series",
     "DEFAULT_REGIME_WINDOW",
     "DEFAULT_HOLD_FACTOR",
+    "SWITCH_WINDOW_FRACTION",
+    "default_switch_window",
 ]
 
 
@@ -35,38 +37,69 @@ class Regime(IntEnum):
     REACHING = 1
     SLIDING = 2
     TWISTING = 3
+    TIME_OPTIMAL = 4
 
 
 DEFAULT_REGIME_WINDOW = 100
-"""Samples (0.1 s at 1 kHz).  A sliding mode must show a ``u`` switch at least this often."""
+"""Samples (0.1 s at 1 kHz) of the live estimate's majority vote."""
 
-DEFAULT_HOLD_FACTOR = 2.0
-"""How far |s| may grow past the step that crossed zero and still count as "held near 0"."""
+SWITCH_WINDOW_FRACTION = 4
+"""A sliding mode must show a ``u`` switch within ``window // 4`` samples (25 ms at the
+default, 50 ms at the controller's 0.2 s): slower than that, a held segment rides the curve."""
+
+
+def default_switch_window(window: int) -> int:
+    """``window // 4`` (at least 1): the switch window of a tracker with this majority window."""
+    return max(1, window // SWITCH_WINDOW_FRACTION)
+
+DEFAULT_HOLD_FACTOR = 1.25
+"""How far |s| may grow past its value at the crossing, in crossing steps plus one, and
+still count as "held near 0" (1.25: a quarter of the step; see the definitions below)."""
 
 # Definitions (one "segment" = the samples from one zero crossing of s to the next).
 #
 # * A *crossing* is a change between non-zero signs of s (zeros are skipped, NaN ignored).
 #   The crossing step d = |s_k - s_(k-1)| is the one-tick motion of s across the surface,
 #   bounded by |s'|*dt; it is the natural, unit-free scale of "near 0" for a sampled loop.
-# * A segment is *held* while |s| <= max(hold_factor*d, s_floor).  In an ideal discrete sliding
-#   mode |s| is at most d right after the crossing and then moves back towards 0 (s*s' < 0
-#   on both sides), so the peak is <= d; hold_factor = 2 leaves room for noise, the O(dt^2)
-#   term of the discrete update and a perturbation that changes within a tick.  A trajectory
-#   that leaves the surface after crossing (twisting, or a perturbation kick) grows |s| by
-#   orders of magnitude beyond d.  s_floor is an absolute floor (e.g. the encoder resolution
-#   mapped to s) below which s is on the surface whatever the crossing step was.
+# * A segment is *held* while |s| <= max(|s_c| + (hold_factor - 1)*d, s_floor), s_c the first
+#   sample after the crossing.  In a discrete sliding mode the surface attracts from both
+#   sides (s*s' < 0), so after the crossing |s| only moves back towards 0: the peak is |s_c|
+#   (measured: exactly so in every sliding phase of the shipped scenarios).  A trajectory that
+#   leaves the surface after crossing grows |s| beyond it: by orders of magnitude in a twist
+#   or after a perturbation kick, and by a fraction of d in the limit cycle a twisting law
+#   settles into at the sampling limit.  That fraction is what hold_factor = 1.25 separates
+#   (the growth past |s_c| in the steady state, unperturbed m = 0.1, U = 1, 1 kHz, in units
+#   of d, which for an unperturbed plant depends on alpha and the integrator only): Euler
+#   alpha = 0.3 -> 1.02, 0.5 -> 0.40, 0.6 -> 0.21, >= 0.8 -> 0; ZOH alpha = 0.3 -> 0.33
+#   (friction 0.29), 0.45 -> 0.10, >= 0.6 -> 0.  So the steady state of alpha = 0.3 is
+#   twisting and that of alpha = 0.6 sliding on both integrators.  s_floor is an absolute
+#   floor (e.g. the encoder resolution mapped to s) below which s is on the surface whatever
+#   the crossing step was.
 # * REACHING:  no crossing yet; or, after a departure, s is one-signed, |s| is decreasing and
 #   the segment is already longer than the previous one (not a shrinking twist).
-# * SLIDING:   the segment is held and u switched within the last `window` samples, i.e. the
-#   switching runs at a rate >= 1/window (at alpha = 0.6 a sliding OTSM switches every ~6
-#   ticks, at alpha = 1 every ~2).  A held segment without any switch in the window (the
-#   alpha = 0.5 ride along the time-optimal curve) is UNKNOWN: neither sliding nor twisting.
+# * SLIDING:   the segment is held and u switched within the last `switch_window` samples
+#   (default window // 4), i.e. the switching runs at a rate >= 1/switch_window (at
+#   alpha = 0.6 a sliding OTSM switches every ~6 ticks, at alpha = 1 every ~2).
+# * TIME_OPTIMAL: the segment is held, u is non-zero and did not switch within the switch
+#   window:
+#   the trajectory rides the switching curve at full force without chattering -- the
+#   time-optimal (Fuller) deceleration of alpha = 0.5 and of the bang-bang law, and its
+#   perturbed twin (alpha * (1 - xi*sign(x2)/U) = 0.5, e.g. alpha = 1 while xi = U/2 pushes
+#   along the velocity).  Tolerance: |s| stays within the hold band of the crossing with no
+#   switch for a whole switch window.  Measured from (-1, 0), unperturbed, m = 0.1, U = 1,
+#   1 kHz, Euler and ZOH: alpha in [0.5, 0.52] (0.4975 overshoots: twisting; 0.525 corrects
+#   often enough: sliding; the settling time at 0.52 is 2 % above that at 0.5).  The ride
+#   must outlast the switch window plus half the majority window (0.15 s for the controller's
+#   0.2 s); from (-0.1, 0) it lasts 0.1 s.  Held with u = 0 (a safe command) is UNKNOWN.
 # * TWISTING:  the segment departed, the previous departed segment was not longer than the
 #   one before it, and this one is (so far) not longer than the previous: crossings with
-#   shrinking gaps, i.e. a switching frequency that grows.  The first departed segment after
-#   reaching or after sliding has no previous gap and counts as twisting (the paper's
-#   "twisting-like mode" after a perturbation step); a live estimate cannot know a segment's
-#   final length, so the second one is provisional until it outlasts the first.
+#   shrinking (or equal, a limit cycle) gaps.  The first departed segment after reaching or
+#   after sliding has no previous gap and counts as twisting (the paper's "twisting-like
+#   mode" after a perturbation step); a live estimate cannot know a segment's final length,
+#   so the second one is provisional until it outlasts the first.  A held segment that
+#   follows a departed one is twisting too while it is not longer than that one: it has not
+#   shown yet that it stays on the surface (in a twisting limit cycle every segment departs,
+#   a few samples after its crossing).
 
 
 class RegimeTracker:
@@ -79,7 +112,9 @@ class RegimeTracker:
 
     __slots__ = (
         "window",
+        "switch_window",
         "hold_factor",
+        "_growth",
         "s_floor",
         "_k",
         "_i",
@@ -88,6 +123,7 @@ class RegimeTracker:
         "_counts",
         "_sw_ring",
         "_sw_sum",
+        "_since_sw",
         "_u_sign",
         "_sign",
         "_crossings",
@@ -108,20 +144,27 @@ class RegimeTracker:
         *,
         hold_factor: float = DEFAULT_HOLD_FACTOR,
         s_floor: float = 0.0,
+        switch_window: int | None = None,
     ) -> None:
         if not isinstance(window, int) or window < 2:
             raise ValueError(f"window must be an integer >= 2, got {window!r}")
+        switch_window = default_switch_window(window) if switch_window is None else switch_window
+        if not isinstance(switch_window, int) or not 1 <= switch_window <= window:
+            raise ValueError(f"switch_window must be an integer in [1, window], got "
+                             f"{switch_window!r}")
         if not (hold_factor >= 1.0 and math.isfinite(hold_factor)):
             raise ValueError(f"hold_factor must be finite and >= 1, got {hold_factor!r}")
         if not (s_floor >= 0.0 and math.isfinite(s_floor)):
             raise ValueError(f"s_floor must be finite and >= 0, got {s_floor!r}")
         self.window = window
+        self.switch_window = switch_window
         self.hold_factor = float(hold_factor)
+        self._growth = self.hold_factor - 1.0
         self.s_floor = float(s_floor)
         self._ring = bytearray(window)
         self._sw_ring = bytearray(window)
         self._zeros = bytes(window)  # reset() copies it in: a memcpy, not a Python loop
-        self._counts = [0, 0, 0, 0]
+        self._counts = [0, 0, 0, 0, 0]
         self.reset()
 
     def reset(self) -> None:
@@ -134,7 +177,9 @@ class RegimeTracker:
         self._ring[:] = self._zeros
         self._sw_ring[:] = self._zeros
         self._counts[0] = self._counts[1] = self._counts[2] = self._counts[3] = 0
+        self._counts[4] = 0
         self._sw_sum = 0
+        self._since_sw = self.switch_window
         self._u_sign = 0
         self._sign = 0
         self._crossings = 0
@@ -162,7 +207,7 @@ class RegimeTracker:
         """Majority of the instantaneous regimes over the last ``window`` samples."""
         c = self._counts
         best = 0
-        for r in (1, 2, 3):
+        for r in (1, 2, 3, 4):
             if c[r] > c[best]:
                 best = r
         return Regime(best)
@@ -183,6 +228,10 @@ class RegimeTracker:
             self._u_sign = -1
         self._sw_sum += sw - self._sw_ring[i]
         self._sw_ring[i] = sw
+        if sw:
+            self._since_sw = 0
+        elif self._since_sw < self.switch_window:
+            self._since_sw += 1
 
         if s != s:  # NaN: no information, state untouched
             inst = Regime.UNKNOWN
@@ -201,8 +250,7 @@ class RegimeTracker:
                         self._shrinking = True
                 self._crossings += 1
                 self._seg_start = k
-                d = abs(s - self._prev_s)
-                ref = self.hold_factor * d
+                ref = a + self._growth * abs(s - self._prev_s)
                 self._seg_ref = ref if ref > self.s_floor else self.s_floor
                 self._departed = False
             elif self._crossings > 0 and a > self._seg_ref:
@@ -212,8 +260,14 @@ class RegimeTracker:
             if self._crossings == 0:
                 inst = Regime.REACHING
             elif not self._departed:
-                if self._sw_sum > 0 or a <= self.s_floor:
+                if self._last_gap > 0 and self._shrinking and (
+                    k - self._seg_start <= self._last_gap
+                ):
+                    inst = Regime.TWISTING
+                elif self._since_sw < self.switch_window or a <= self.s_floor:
                     inst = Regime.SLIDING
+                elif u > 0.0 or u < 0.0:
+                    inst = Regime.TIME_OPTIMAL
                 else:
                     inst = Regime.UNKNOWN
             elif self._last_gap == 0 or (
@@ -246,8 +300,8 @@ class RegimeTrackerBatch:
     The same definitions and the same state machine (tested sample-for-sample against the
     scalar tracker), written for speed: int8/int16/bool arithmetic on preallocated buffers and
     float selects only where needed, so the batch simulator can afford it every tick.  Two
-    exact reformulations: "a u switch within the last ``window`` samples" is kept as a
-    saturating samples-since-last-switch counter instead of a ring sum, and the crossing step
+    exact reformulations: "a u switch within the last ``switch_window`` samples" is a
+    saturating samples-since-last-switch counter (as in the scalar tracker), and the crossing step
     ``|s_k - s_(k-1)|`` is computed as ``|s_k| + |s_(k-1)|`` (equal in IEEE arithmetic, the
     signs being opposite).  ``update`` returns an int8 array of :class:`Regime` values, a
     buffer reused by the next call.
@@ -260,18 +314,21 @@ class RegimeTrackerBatch:
         *,
         hold_factor: float = DEFAULT_HOLD_FACTOR,
         s_floor: float = 0.0,
+        switch_window: int | None = None,
     ) -> None:
         import numpy as np
 
-        RegimeTracker(window, hold_factor=hold_factor, s_floor=s_floor)  # validates
+        sw_win = RegimeTracker(window, hold_factor=hold_factor, s_floor=s_floor,
+                               switch_window=switch_window).switch_window  # validates
         if window > 32767:
             raise ValueError(f"window must be <= 32767 for the batch tracker, got {window}")
         self.n = n = int(n)
         self.window = window
+        self.switch_window = sw_win
         self.hold_factor = float(hold_factor)
         self.s_floor = float(s_floor)
-        # samples since the last u switch, saturating at `window`
-        self._since = np.full(n, window, dtype=np.int8 if window <= 127 else np.int16)
+        # samples since the last u switch, saturating at `switch_window`
+        self._since = np.full(n, sw_win, dtype=np.int8 if sw_win <= 127 else np.int16)
         self._u_last = np.zeros(n, dtype=np.int8)
         self._sign = np.zeros(n, dtype=np.int8)
         self.reached = np.zeros(n, dtype=bool)
@@ -293,6 +350,8 @@ class RegimeTrackerBatch:
         self._sw = np.empty(n, dtype=bool)
         self._b1 = np.empty(n, dtype=bool)
         self._b2 = np.empty(n, dtype=bool)
+        self._b3 = np.empty(n, dtype=bool)
+        self._b4 = np.empty(n, dtype=bool)
         self._zero = np.empty(n, dtype=bool)
         self._out = np.empty(n, dtype=np.int8)
         self.switched = self._sw
@@ -342,7 +401,7 @@ class RegimeTrackerBatch:
             self._u_last *= zero.view(np.int8)
             self._u_last += us
         since = self._since
-        np.less(since, self.window, out=b1)
+        np.less(since, self.switch_window, out=b1)
         since += b1.view(np.int8)
         np.logical_not(sw, out=b1)
         since *= b1.view(np.int8)
@@ -368,7 +427,8 @@ class RegimeTrackerBatch:
             self._gap += g
             d = self._d
             np.add(a, pa, out=d)  # == |s - s_prev| at a crossing
-            d *= self.hold_factor
+            d *= self.hold_factor - 1.0
+            d += a  # the hold band |s_c| + (hold_factor - 1)*d
             if self.s_floor > 0.0:
                 np.maximum(d, self.s_floor, out=d)
             self._seg_ref = np.where(cross, d, self._seg_ref)
@@ -385,23 +445,41 @@ class RegimeTrackerBatch:
         self._sign *= zero.view(np.int8)
         self._sign += sg
 
-        # classification (departed implies reached):
-        #   not reached                                 -> REACHING (1)
-        #   held and (u switched in window or s on 0)   -> SLIDING (2), else UNKNOWN (0)
-        #   departed and segment <= previous gap        -> TWISTING (3)
-        #   departed, longer, |s| decreasing            -> REACHING (1), else UNKNOWN (0)
+        # classification (departed implies reached; "held" = reached and not departed):
+        #   not reached                                          -> REACHING (1)
+        #   held, after a departed segment, not longer than it   -> TWISTING (3, provisional)
+        #   else held and (u switched in switch window or s on 0) -> SLIDING (2)
+        #   else held and u != 0                                 -> TIME_OPTIMAL (4)
+        #   departed and segment <= previous gap                 -> TWISTING (3)
+        #   departed, longer, |s| decreasing                     -> REACHING (1), else UNKNOWN
+        b3, b4 = self._b3, self._b4
         out = self._out
-        slide = np.less(since, self.window, out=b1)
+        held = np.logical_not(departed, out=b1)
+        held &= self.reached
+        prov = np.greater(self._gap, 0, out=b2)
+        prov &= self._shrinking
+        prov &= np.less_equal(seg_len, self._gap, out=b3)
+        prov &= held
+        slide = np.less(since, self.switch_window, out=b3)
         if self.s_floor > 0.0:
-            slide |= np.less_equal(a, self.s_floor, out=b2)
+            slide |= np.less_equal(a, self.s_floor, out=b4)
         else:
             slide |= zero  # s == 0 exactly (NaN is overridden below)
-        slide &= self.reached
-        np.logical_not(departed, out=b2)
-        slide &= b2
-        np.logical_not(self.reached, out=b2)
+        slide &= held
+        np.logical_not(prov, out=b4)
+        slide &= b4
         np.add(slide.view(np.int8), slide.view(np.int8), out=out)
-        out += b2.view(np.int8)
+        np.logical_not(self.reached, out=b4)
+        out += b4.view(np.int8)
+        np.multiply(prov.view(np.int8), 3, out=t8)
+        out += t8
+        # held, neither sliding nor provisional twisting, u != 0: time-optimal
+        held &= np.logical_not(slide, out=b4)
+        held &= np.logical_not(prov, out=b4)
+        if us is not None:
+            held &= np.not_equal(us, 0, out=b4)
+        np.multiply(held.view(np.int8), 4, out=t8)
+        out += t8
         if departed.any():
             twist = np.less_equal(seg_len, self._gap, out=b1)
             twist &= self._shrinking
@@ -476,11 +554,11 @@ def classify_regime(
         raise ValueError(f"dt must be finite and > 0, got {dt!r}")
     window = max(2, int(round(window_s / dt)))
     reg = regime_series(s, u, window=window, hold_factor=hold_factor, s_floor=s_floor)
-    after = np.flatnonzero((reg == Regime.SLIDING) | (reg == Regime.TWISTING))
+    after = np.flatnonzero(reg >= Regime.SLIDING)  # SLIDING, TWISTING or TIME_OPTIMAL
     if after.size == 0:
         fin = s[np.isfinite(s)]
         if fin.size >= 2 and abs(fin[-1]) < abs(fin[0]):
             return Regime.REACHING
         return Regime.UNKNOWN
-    counts = np.bincount(reg[after[0]:], minlength=4)
+    counts = np.bincount(reg[after[0]:], minlength=len(Regime))
     return Regime(int(np.argmax(counts)))

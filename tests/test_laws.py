@@ -283,10 +283,15 @@ def test_growing_gaps_are_not_twisting():
 
 
 def test_slow_switching_on_the_surface_is_not_sliding():
-    # held within the crossing step but no switch for longer than the window
+    # held within the crossing step but no switch for longer than the window: riding the
+    # curve at full force is the time-optimal regime; held with u = 0 (a safe command) is not
     s = np.concatenate([np.linspace(-0.1, -1e-3, 50), np.full(500, 1e-4)])
     reg = regime_series(s, -np.sign(s), window=100)
     assert reg[60] == Regime.SLIDING
+    assert reg[-1] == Regime.TIME_OPTIMAL
+    u = -np.sign(s)
+    u[60:] = 0.0
+    reg = regime_series(s, u, window=100)
     assert reg[-1] == Regime.UNKNOWN
 
 
@@ -387,7 +392,7 @@ def test_batch_tracker_matches_scalar_sample_for_sample(seed, relay):
     for i in range(s.shape[0]):
         want = regime_series(s[i], u[i], window=window)
         np.testing.assert_array_equal(got[i], want, err_msg=f"trajectory {i}")
-    assert len(set(got.ravel().tolist())) == 4  # every regime occurred: a meaningful check
+    assert len(set(got.ravel().tolist())) == len(Regime)  # every regime occurred: meaningful
 
 
 def test_classifier_threshold_is_scale_free():

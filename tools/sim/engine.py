@@ -209,20 +209,21 @@ def count_switches(u: np.ndarray) -> int:
 
 
 def dominant_regime(regime: np.ndarray | None, settle_index: int | None) -> str | None:
-    """Most frequent regime from the first sample that reached s = 0 (the first SLIDING or
-    TWISTING sample) up to the settling sample -- the convergence phase.  After settling the
-    loop chatters at the discretisation limit (a ~U/m*dt^2 limit cycle), which is a quasi-
-    sliding mode for every alpha and says nothing about how the trajectory converged; if the
-    run never settles, up to the end.  Never reached: "reaching".  Not tracked: None."""
+    """Most frequent regime from the first sample that reached s = 0 (the first SLIDING,
+    TWISTING or TIME_OPTIMAL sample) up to the settling sample -- the convergence phase.
+    After settling the loop sits in a ~U/m*dt^2 limit cycle at the sampling limit (sliding
+    for alpha = 0.6, twisting for alpha = 0.3: see :mod:`otsm_rt.regime`), which says little
+    about how the trajectory converged; if the run never settles, up to the end.  Never
+    reached: "reaching".  Not tracked: None."""
     if regime is None:
         return None
     reg = np.asarray(regime)
-    hit = np.flatnonzero((reg == Regime.SLIDING) | (reg == Regime.TWISTING))
+    hit = np.flatnonzero(reg >= Regime.SLIDING)  # sliding, twisting or time-optimal
     if hit.size == 0:
         return "reaching" if np.any(reg == Regime.REACHING) else "unknown"
     start = int(hit[0])
     end = len(reg) if settle_index is None or settle_index <= start else settle_index
-    counts = np.bincount(reg[start:end].astype(np.int64), minlength=4)
+    counts = np.bincount(reg[start:end].astype(np.int64), minlength=len(Regime))
     return Regime(int(np.argmax(counts))).name.lower()
 
 
