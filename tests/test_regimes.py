@@ -5,7 +5,8 @@ alpha = 0.3 twists, 0.5 and the bang-bang law ride the time-optimal curve, 0.6 a
 (the convergence phase); live is what ``ControllerStatus.Regime`` would carry: the majority of
 a :class:`RegimeTracker` with the controller's window, fed the same (s, u) the daemon computes.
 The steady state is a limit cycle at the sampling limit; alpha = 0.3's is a twisting one and
-must not read SLIDING, alpha = 0.6's is a quasi-sliding chatter.
+must not read SLIDING, alpha = 0.6's is a quasi-sliding chatter.  Plus the perturbed sliding
+condition as ``otsm-sim --json`` reports it.
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ import json
 import numpy as np
 import pytest
 
-from otsm_rt.config import load_scenario
+from otsm_rt.config import list_scenarios, load_scenario
 from otsm_rt.controller import REGIME_WINDOW_S
 from otsm_rt.regime import Regime, RegimeTracker, RegimeTrackerBatch, regime_series
 from otsm_tools.sim import cli as sim_cli
+from otsm_tools.sim.condition import alpha_for, condition, scenario_condition, threshold
 from otsm_tools.sim.engine import metrics, simulate, simulate_batch
 
 CASES = {  # law overrides -> (offline label, live label while converging, live steady state)
@@ -124,3 +126,45 @@ def test_a_safe_command_on_the_curve_is_not_time_optimal():
     batch = RegimeTrackerBatch(1)
     got = [batch.update(np.array([a]), np.array([b]))[0] for a, b in zip(s, u, strict=True)]
     assert got[-1] == Regime.UNKNOWN
+
+
+# ------------------------------------------------------------------------------- condition
+
+
+def test_the_perturbed_sliding_condition():
+    # matched model: U(1 - 1/(2 alpha))
+    assert threshold(0.6, model_mass=0.1, force_bound=1.0) == pytest.approx(1.0 / 6.0)
+    assert threshold(0.5, model_mass=0.1, force_bound=1.0) == pytest.approx(0.0)
+    # |xi| = U/2 in the worst case: alpha > 1; Coulomb friction Fc = U/2: alpha > 1/3
+    assert condition(0.6, 0.5, model_mass=0.1, force_bound=1.0).alpha_min == pytest.approx(1.0)
+    assert condition(0.6, -0.5, model_mass=0.1, force_bound=1.0).alpha_min == pytest.approx(
+        1.0 / 3.0)
+    # a plant twice as heavy halves alpha: bit for bit the matched run with alpha/2
+    c = condition(0.6, -0.5, model_mass=0.1, plant_mass=0.2, force_bound=1.0)
+    assert c.alpha_eff == pytest.approx(0.3) and not c.holds
+    assert c.threshold == pytest.approx(threshold(0.3, model_mass=0.1, force_bound=1.0))
+    # alpha_for inverts the threshold, margin and mass ratio included
+    for push, margin, ratio in ((0.0, 0.1, 1.0), (0.5, 0.1, 1.2), (-0.5, 0.05, 2.0)):
+        a = alpha_for(push, force_bound=1.0, margin=margin, mass_ratio=ratio)
+        assert threshold(a, model_mass=1.0, plant_mass=ratio, force_bound=1.0) == \
+            pytest.approx(push + margin)
+    assert alpha_for(0.95, force_bound=1.0, margin=0.1) is None
+
+
+@pytest.mark.parametrize("name", list_scenarios())
+def test_sim_json_reports_the_margin_of_the_condition(name, capsys):
+    assert sim_cli.main(["--scenario", name, "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    cond = row["sliding_condition"]
+    sc = load_scenario(name)
+    want = {"none": 1 / 6, "friction": 1 / 6 + 0.5, "harmonic": 1 / 6 - 0.5,
+            "binary": 1 / 6 - 0.5, "twisting_alpha03": 1 - 1 / 0.6}.get(name)
+    if want is not None:
+        assert cond["margin"] == pytest.approx(want)
+    assert cond == scenario_condition(sc).to_dict()
+    assert cond["holds"] == (cond["margin"] > 0)
+    # the offline label agrees with the condition where it is decisive
+    if cond["margin"] > 0.1:
+        assert row["regime"] == "sliding"
+    if cond["margin"] < -0.5:
+        assert row["regime"] == "twisting"

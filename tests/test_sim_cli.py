@@ -140,7 +140,9 @@ def test_sweep_alpha_json(capsys):
     # the same figures as single runs
     rc, out, _ = run_cli(capsys, "--scenario", "none", "--alpha", "0.3", "--json")
     (single,) = json_lines(out)
-    assert {k: rows[0][k] for k in METRIC_KEYS} == single
+    keys = (*METRIC_KEYS, "sliding_condition")
+    assert set(single) == set(keys)
+    assert {k: rows[0][k] for k in keys} == single
 
 
 def test_sweep_without_regime(capsys):

@@ -119,7 +119,8 @@ _COLUMNS = (
     ("switches", "switches", ">8", "d"),
     ("max|u|", "max_abs_u", ">7", ".3g"),
     ("final|x1|", "final_abs_x1", ">10", ".2e"),
-    ("regime", "regime", "<9", "s"),
+    ("margin", "sliding_margin", ">7", ".3g"),
+    ("regime", "regime", "<12", "s"),
 )
 
 
@@ -130,6 +131,7 @@ def _table(rows: Sequence[dict[str, Any]], extra: Sequence[str] = ()) -> str:
     head = " ".join(format(h, a) for h, _, a, _ in cols)
     lines = [head, "-" * len(head)]
     for r in rows:
+        r = {**r, "sliding_margin": (r.get("sliding_condition") or {}).get("margin")}
         lines.append(" ".join(format(_fmt(r.get(k), f), a) for _, k, a, f in cols))
     return "\n".join(lines)
 
@@ -176,6 +178,7 @@ def _run(args: argparse.Namespace) -> int:
         except ValueError as e:  # a law the config accepted but the engine cannot build
             raise config.ConfigError(sc.source, "controller.law", str(e)) from None
         m = metrics(r, tol=args.tol)
+        m["sliding_condition"] = _sliding_condition(sc)
         rows.append(m)
         runs.append((sc, r, m))
         if args.json:
@@ -187,6 +190,19 @@ def _run(args: argparse.Namespace) -> int:
         for p in _plots_run(Path(args.plot), runs):
             print(f"wrote {p}", file=sys.stderr if args.json else sys.stdout)
     return EXIT_OK
+
+
+def _sliding_condition(scenario: Any, alpha: float | None = None) -> dict[str, Any] | None:
+    """The perturbed sliding condition for the scenario (``alpha`` overriding its own), as
+    JSON: threshold, push, margin (force units), alpha_eff, alpha_min; None for non-OTSM."""
+    from otsm_tools.sim.condition import scenario_condition
+
+    if alpha is not None:
+        from otsm_tools.sim.engine import with_alpha
+
+        scenario = with_alpha(scenario, alpha)
+    cond = scenario_condition(scenario)
+    return None if cond is None else cond.to_dict()
 
 
 def _plots_run(outdir: Path, runs: Sequence[tuple[Any, Any, dict[str, Any]]]) -> list[Path]:
@@ -213,11 +229,22 @@ def _plots_run(outdir: Path, runs: Sequence[tuple[Any, Any, dict[str, Any]]]) ->
         results.append(simulate(sc))
         laws.append(make_law(law_cfg, ctrl.mass, ctrl.force_bound))
     written.append(plots.plot_alpha_phase(results, laws, outdir / "phase_alpha.png"))
+    # Fig. 1: the time-optimal parabola, with the sampled bang-bang loop on the same plant
+    bb = dataclasses.replace(base.controller.law, kind="bang_bang")
+    bb_run = simulate(dataclasses.replace(base, name="bang_bang", plant=plant,
+                                          controller=dataclasses.replace(base.controller,
+                                                                         law=bb)))
+    written.append(plots.plot_time_optimal(
+        plant.mass, min(base.controller.force_bound, plant.force_bound),
+        outdir / "time_optimal.png", x1_0=-1.0,
+        trajectory=(bb_run.x1, bb_run.x2, f"bang-bang law, sampled at {base.plant.period_s * 1e3:g} ms")))
     for sc, r, m in runs:
         law = make_law(sc.controller.law, sc.controller.mass, sc.controller.force_bound)
         idx = plots.settle_index_of(m["settling_time_s"], r.dt)
         written.append(plots.plot_scenario(r, law, outdir / f"{_safe(sc.name)}.png",
                                            settle_index=idx, title=sc.description))
+        written.append(plots.plot_steady_state(r.t, r.x1, outdir / f"{_safe(sc.name)}_steady.png",
+                                               settle_index=idx, title=sc.description))
     return written
 
 
@@ -251,6 +278,8 @@ def _sweep(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise config.ConfigError(sc.source, "controller.law", str(e)) from None
     rows = batch_metrics(batch)
+    for r in rows:
+        r["sliding_condition"] = _sliding_condition(sc, r["alpha"])
     swept = [k for k, v in (("alpha", alphas), ("x0", x0), ("v0", v0)) if v is not None]
     if args.json:
         _emit_json(rows, sys.stdout)

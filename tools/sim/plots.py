@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_alpha_phase", "plot_scenario", "plot_sweep"]
+__all__ = ["plot_alpha_phase", "plot_scenario", "plot_steady_state", "plot_sweep",
+           "plot_time_optimal", "time_optimal_arcs"]
 
 _COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
 
@@ -203,6 +204,99 @@ def plot_sweep(
         axp.grid(True, lw=0.3)
         if len(trajectories) <= 8:
             axp.legend(fontsize=7, loc="upper right")
+    return _save(fig, path)
+
+
+def time_optimal_arcs(mass: float, force_bound: float, x1_0: float,
+                      n: int = 400) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The time-optimal trajectory from ``(x1_0, 0)`` to the origin, exactly: full force
+    towards the origin along ``x1 = x1_0 + sign*m/(2U) x2^2`` up to the switching curve, then
+    the decelerating arc ``x1 = -m/(2U) x2|x2|`` (eq. (6) of the paper) into the origin.
+    Returns ``(x1_acc, x2_acc, x1_dec, x2_dec)``."""
+    c = mass / (2.0 * force_bound)
+    sgn = -1.0 if x1_0 > 0 else 1.0  # the direction of motion
+    v_s = math.sqrt(abs(x1_0) / (2.0 * c))  # |x2| where the arcs meet (x1 = x1_0 / 2)
+    x2_acc = sgn * np.linspace(0.0, v_s, n)
+    x1_acc = x1_0 + sgn * c * x2_acc**2
+    x2_dec = sgn * np.linspace(v_s, 0.0, n)
+    x1_dec = -c * x2_dec * np.abs(x2_dec)
+    return x1_acc, x2_acc, x1_dec, x2_dec
+
+
+def plot_time_optimal(mass: float, force_bound: float, path: str | Path, *,
+                      x1_0: float = -1.0, trajectory: tuple[Any, Any, str] | None = None,
+                      ) -> Path:
+    """Fig. 1 of the paper: the time-optimal switching curve ``x1 = -m/(2U) x2|x2|`` (both
+    branches), the decelerating parabola after the one switch, and the accelerating arc that
+    leads onto it from ``(x1_0, 0)``; ``trajectory`` = ``(x1, x2, label)`` overlays a run."""
+    fig = _figure(7.0, 5.0)
+    ax = fig.add_subplot()
+    x1a, x2a, x1d, x2d = time_optimal_arcs(mass, force_bound, x1_0)
+    vmax = float(np.max(np.abs(x2a))) * 1.25
+    if trajectory is not None:
+        vmax = max(vmax, float(np.nanmax(np.abs(trajectory[1]))) * 1.1)
+    x2c = np.linspace(-vmax, vmax, 801)
+    c = mass / (2.0 * force_bound)
+    ax.plot(-c * x2c * np.abs(x2c), x2c, color="0.35", lw=0.9, ls="--",
+            label="switching curve x1 = -m/(2U) x2|x2|")
+    ax.plot(x1a, x2a, color=_COLORS[0], lw=1.6, label="full force towards the origin")
+    ax.plot(x1d, x2d, color=_COLORS[1], lw=2.2,
+            label="decelerating parabola $u = -U$ sign$(x_2)$")
+    ax.plot([x1a[-1]], [x2a[-1]], "o", color=_COLORS[1], ms=5, label="the one switch")
+    if trajectory is not None:
+        ax.plot(trajectory[0], trajectory[1], color=_COLORS[2], lw=0.9, alpha=0.9,
+                label=trajectory[2])
+    ax.plot([x1_0], [0.0], "ko", ms=4)
+    ax.plot([0.0], [0.0], "k+", ms=10)
+    mid = len(x1d) // 2
+    ax.annotate("", xy=(x1d[mid + 5], x2d[mid + 5]), xytext=(x1d[mid], x2d[mid]),
+                arrowprops={"arrowstyle": "->", "color": _COLORS[1], "lw": 1.5})
+    lo = min(x1_0, float(np.min(x1d)), 0.0)
+    hi = max(x1_0, float(np.max(x1d)), 0.0)
+    ax.set_xlim(*_pad(lo, hi))
+    ax.set_ylim(-vmax, vmax)
+    ax.axhline(0.0, color="0.6", lw=0.5)
+    ax.axvline(0.0, color="0.6", lw=0.5)
+    ax.set_xlabel("$x_1$")
+    ax.set_ylabel("$x_2$")
+    t_opt = 2.0 * math.sqrt(mass * abs(x1_0) / force_bound)
+    ax.set_title("Decelerating trajectory of time-optimal control (Fig. 1)\n"
+                 f"m = {mass:g}, U = {force_bound:g}, from ({x1_0:g}, 0): "
+                 f"t_opt = {t_opt:.3f} s", fontsize=10)
+    ax.legend(loc="best", fontsize=7)
+    ax.grid(True, lw=0.3)
+    return _save(fig, path)
+
+
+def plot_steady_state(t: Any, x1: Any, path: str | Path, *, settle_index: int | None = None,
+                      title: str = "") -> Path:
+    """The zoomed steady-state output error x1(t) after settling (the zoom of Fig. 4): the
+    limit cycle at the sampling limit, on its own scale.  Without a settling index, the last
+    30 % of the run."""
+    t = np.asarray(t, dtype=float)
+    x1 = np.asarray(x1, dtype=float)
+    k0 = settle_index if settle_index is not None and settle_index < t.size - 1 else None
+    if k0 is None:
+        k0 = min(int(0.7 * t.size), max(t.size - 2, 0))
+    # the scale of the residual: the second half after settling; show from where |x1| enters
+    # three times that band (the end of the approach) to the end
+    tail = np.abs(x1[k0 + (t.size - k0) // 2:])
+    amp = float(np.nanmax(tail)) if tail.size else 0.0
+    inside = np.flatnonzero(np.abs(x1[k0:]) <= 3.0 * amp) if amp > 0.0 else np.zeros(0, int)
+    if inside.size:
+        k0 += int(inside[0])
+    fig = _figure(7.5, 3.6)
+    ax = fig.add_subplot()
+    ax.plot(t[k0:], x1[k0:], color=_COLORS[0], lw=0.8, marker=".", ms=2)
+    ax.axhline(0.0, color="0.6", lw=0.5)
+    if amp > 0.0:
+        ax.set_ylim(-3.3 * amp, 3.3 * amp)
+    ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("$x_1$")
+    head = f"steady-state output error, zoomed: |x1| <= {amp:.2e} at the end"
+    ax.set_title(f"{head}\n{title}" if title else head, fontsize=9)
+    ax.grid(True, lw=0.3)
     return _save(fig, path)
 
 

@@ -118,3 +118,22 @@ def recorded_sections(metadata: dict[str, dict[str, str]]) -> Iterator[tuple[str
         for section, d in parts:
             if d:
                 yield section, d, rec.get("path", "")
+
+
+def recorded_config(metadata: dict[str, dict[str, str]], section: str, node: int) -> Any:
+    """The ``"controller"`` or ``"plant"`` config recorded for axis ``node``, validated (the
+    first one that loads, in metadata-name order), else None."""
+    from otsm_rt import config
+
+    load = (config.controller_config_from_dict if section == "controller"
+            else config.plant_config_from_dict)
+    for sec, d, path in recorded_sections(metadata):
+        if sec != section:
+            continue
+        try:
+            cfg = load(d, path or None)
+        except config.ConfigError:
+            continue
+        if cfg.node_id == node:
+            return cfg
+    return None

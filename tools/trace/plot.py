@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from otsm_rt.codec import MsgType
-from otsm_tools.trace.frames import Gate, iter_raw, recorded_sections
+from otsm_tools.trace.frames import Gate, iter_raw, recorded_config
 from otsm_tools.trace.mcap_io import TraceReader
 
 NS = 1_000_000_000
@@ -99,18 +99,7 @@ def report_plots(rep: dict[str, Any], out_dir: str | Path) -> list[Path]:
 
 def _controller_cfg(metadata: dict[str, dict[str, str]], node: int) -> Any:
     """The controller config recorded for ``node`` (scenario or controller file), else None."""
-    from otsm_rt import config
-
-    for section, d, path in recorded_sections(metadata):
-        if section != "controller":
-            continue
-        try:
-            cfg = config.controller_config_from_dict(d, path or None)
-        except config.ConfigError:
-            continue
-        if cfg.node_id == node:
-            return cfg
-    return None
+    return recorded_config(metadata, "controller", node)
 
 
 def load_run(path: str | Path, node: int | None = None, progress: bool | None = None,
@@ -186,8 +175,9 @@ def paper_plots(
     progress: bool | None = None,
     warn: Any = None,
 ) -> list[Path]:
-    """Phase portrait (x1, x2) with the switching curve and a zoom near the origin, and the
-    time series x1, 0.1 x2, u, xi (the paper's Fig. 3-5 layout) from a recorded run."""
+    """Phase portrait (x1, x2) with the switching curve and a zoom near the origin, the
+    time series x1, 0.1 x2, u, xi (the paper's Fig. 3-5 layout), the run over the
+    time-optimal parabola (Fig. 1) and the zoomed steady-state x1(t) from a recorded run."""
     from otsm_rt import config, laws
 
     run = load_run(path, node, progress=progress, warn=warn)
@@ -285,7 +275,9 @@ def paper_plots(
     p2 = out / "time_series.png"
     fig.savefig(p2)
     plt.close(fig)
-    return [p1, p2]
+    from otsm_tools.trace.figures import extra_paper_figures
+
+    return [p1, p2, *extra_paper_figures(t, x1, x2, cfg, out)]
 
 
 def _lims(v: np.ndarray, margin: float) -> tuple[float, float]:
