@@ -35,10 +35,13 @@ law:
   # bang_bang time-optimal switching curve x1 + m/(2U)*x2*|x2| = 0      (no gains)
   # (see otsm_rt/laws.py for the exact definitions)
   kind: otsm
-  # OTSM shaping factor alpha > 0 (dimensionless):
+  # OTSM shaping factor alpha > 0 (dimensionless), without perturbation:
   #   > 0.5 terminal sliding mode (reaches the curve, then slides into the origin)
   #   = 0.5 time-optimal (Fuller) switching curve: settles in 2*sqrt(m*|x1|/U)
   #   < 0.5 twisting around the origin; -> 0 harmonic oscillation
+  # A perturbation xi slides only while xi*sign(x2) < U*(1 - 1/(2*alpha)): friction (which
+  # brakes) lowers the bound, a push along the motion raises it (|xi| = U/2: alpha > 1).
+  # otsm-tune measures it from a recorded run and recommends alpha (README, "Tuning alpha").
   alpha: 0.6
   # TSM/NTSM gain beta > 0.
   beta: 1.0
