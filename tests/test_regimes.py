@@ -168,3 +168,15 @@ def test_sim_json_reports_the_margin_of_the_condition(name, capsys):
         assert row["regime"] == "sliding"
     if cond["margin"] < -0.5:
         assert row["regime"] == "twisting"
+
+
+def test_the_bench_report_states_the_condition():
+    from otsm_tools.bench import cli as bench_cli
+
+    cond = bench_cli._sliding_condition(load_scenario("friction", ["plant.mass=0.2"]))
+    assert cond["alpha_eff"] == pytest.approx(0.3) and cond["margin"] == pytest.approx(-1 / 6)
+    (line,) = bench_cli._condition_line(cond)
+    assert "U(1 - 1/(2 alpha_eff))" in line and "violated" in line and "-0.167" in line
+    assert bench_cli._sliding_condition(load_scenario(
+        "none", ["controller.law.kind=bang_bang"])) is None
+    assert bench_cli._condition_line(None) == []

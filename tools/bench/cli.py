@@ -423,6 +423,7 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
         "channel": args.channel if mode != "virtual" else "virtual",
         "duration_s": args.duration,
         "alpha": scenario.controller.law.alpha,
+        "sliding_condition": _sliding_condition(scenario),
         "time_optimal_s": (2.0 * math.sqrt(scenario.controller.mass
                                            * abs(scenario.plant.initial_position
                                                  - scenario.controller.setpoint.position)
@@ -483,6 +484,22 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
     return report
 
 
+def _sliding_condition(scenario: Any) -> dict[str, Any] | None:
+    """The scenario's perturbed sliding condition (otsm_tools.sim.condition), as JSON."""
+    from otsm_tools.sim.condition import scenario_condition
+
+    cond = scenario_condition(scenario)
+    return None if cond is None else cond.to_dict()
+
+
+def _condition_line(cond: dict[str, Any] | None) -> list[str]:
+    if not cond:
+        return []
+    return [f"  sliding condition xi*sign(x2) < U(1 - 1/(2 alpha_eff)): margin "
+            f"{cond['margin']:.3g} ({'holds' if cond['holds'] else 'violated'}, alpha_eff "
+            f"{cond['alpha_eff']:.3g})"]
+
+
 def run_log(run: dict[str, Any], name: str) -> str:
     """The log file of child *name* of this run, for error messages."""
     for c in run.get("children", []):
@@ -512,6 +529,7 @@ def format_report(r: dict[str, Any]) -> str:
     lines += [
         f"  final |x1|        {fx:.3g}" if isinstance(fx, float) else "  final |x1|        n/a",
         f"  regime            {r.get('regime', 'n/a')}",
+        *_condition_line(r.get("sliding_condition")),
         f"  max |u|           {r.get('max_abs_u', 'n/a')}",
         f"  reaction latency  {_fmt_dist(r.get('reaction_latency_us'))}  (us)",
         f"  period lateness   {_fmt_dist(r.get('period_lateness_us'))}  (us)",
