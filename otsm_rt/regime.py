@@ -456,30 +456,37 @@ class RegimeTrackerBatch:
         out = self._out
         held = np.logical_not(departed, out=b1)
         held &= self.reached
-        prov = np.greater(self._gap, 0, out=b2)
-        prov &= self._shrinking
-        prov &= np.less_equal(seg_len, self._gap, out=b3)
-        prov &= held
         slide = np.less(since, self.switch_window, out=b3)
         if self.s_floor > 0.0:
             slide |= np.less_equal(a, self.s_floor, out=b4)
         else:
             slide |= zero  # s == 0 exactly (NaN is overridden below)
         slide &= held
-        np.logical_not(prov, out=b4)
-        slide &= b4
+        prov = None
+        if self._gap.any():  # only after a departed segment
+            prov = np.greater(self._gap, 0, out=b2)
+            prov &= self._shrinking
+            prov &= np.less_equal(seg_len, self._gap, out=b4)
+            prov &= held
+            if prov.any():
+                np.logical_not(prov, out=b4)
+                slide &= b4
+                held &= b4  # neither sliding nor time-optimal
+                np.multiply(prov.view(np.int8), 3, out=t8)
+            else:
+                prov = None
         np.add(slide.view(np.int8), slide.view(np.int8), out=out)
+        if prov is not None:
+            out += t8
         np.logical_not(self.reached, out=b4)
         out += b4.view(np.int8)
-        np.multiply(prov.view(np.int8), 3, out=t8)
-        out += t8
         # held, neither sliding nor provisional twisting, u != 0: time-optimal
         held &= np.logical_not(slide, out=b4)
-        held &= np.logical_not(prov, out=b4)
         if us is not None:
             held &= np.not_equal(us, 0, out=b4)
-        np.multiply(held.view(np.int8), 4, out=t8)
-        out += t8
+        if held.any():
+            np.multiply(held.view(np.int8), 4, out=t8)
+            out += t8
         if departed.any():
             twist = np.less_equal(seg_len, self._gap, out=b1)
             twist &= self._shrinking
