@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from otsm_rt.codec import MsgType
-from otsm_tools.trace.frames import Gate, iter_raw, recorded_sections
+from otsm_tools.trace.frames import Gate, iter_raw, recorded_config
 from otsm_tools.trace.mcap_io import TraceReader
 from otsm_tools.trace.reference import ReferenceFollower
 
@@ -100,18 +100,7 @@ def report_plots(rep: dict[str, Any], out_dir: str | Path) -> list[Path]:
 
 def _controller_cfg(metadata: dict[str, dict[str, str]], node: int) -> Any:
     """The controller config recorded for ``node`` (scenario or controller file), else None."""
-    from otsm_rt import config
-
-    for section, d, path in recorded_sections(metadata):
-        if section != "controller":
-            continue
-        try:
-            cfg = config.controller_config_from_dict(d, path or None)
-        except config.ConfigError:
-            continue
-        if cfg.node_id == node:
-            return cfg
-    return None
+    return recorded_config(metadata, "controller", node)
 
 
 def load_run(path: str | Path, node: int | None = None, progress: bool | None = None,
@@ -218,11 +207,13 @@ def paper_plots(
     progress: bool | None = None,
     warn: Any = None,
 ) -> list[Path]:
-    """The paper's figure (:func:`otsm_tools.sim.plots.plot_scenario`, as `otsm-sim --plot`
-    draws it) from a recorded run, in two files: the phase portrait with the switching curve and
-    a zoom near the origin, and the time series x1, 0.1 x2, xi, u."""
+    """The paper's figures from a recorded run, drawn as `otsm-sim --plot` draws them
+    (:mod:`otsm_tools.sim.plots`): the phase portrait with the switching curve and a zoom near
+    the origin, the time series x1, 0.1 x2, xi, u (Figs. 3-5, as two files), the run over the
+    time-optimal parabola (Fig. 1) and the zoomed steady-state x1(t)."""
     from otsm_rt import laws
     from otsm_tools.sim import plots
+    from otsm_tools.trace.figures import extra_paper_figures
 
     run = load_run(path, node, progress=progress, warn=warn)
     cfg = run["config"] or _default_cfg(run["node"])
@@ -241,7 +232,8 @@ def paper_plots(
     view = run_view(run, x1, x2, name=f"{Path(path).name}, axis{run['node']}")
     return [plots.plot_scenario(view, law, out / "phase_portrait.png", panels="phase",
                                 title=title, zoom=zoom),
-            plots.plot_scenario(view, law, out / "time_series.png", panels="time", title=title)]
+            plots.plot_scenario(view, law, out / "time_series.png", panels="time", title=title),
+            *extra_paper_figures(view.t, x1, x2, cfg, out)]
 
 
 def run_view(run: dict[str, Any], x1: np.ndarray, x2: np.ndarray, name: str) -> Any:
