@@ -480,7 +480,7 @@ def test_the_kernel_and_the_numpy_fallback_agree_on_a_large_batch(name):
     slow = simulate_batch(sc, record=False, backend="numpy", **kw)
     assert (fast.backend, slow.backend) == ("numba", "numpy")
     np.testing.assert_array_equal(fast.regime, slow.regime)
-    assert len(np.unique(fast.regime)) == 4  # every regime occurs: a meaningful comparison
+    assert len(np.unique(fast.regime)) == 5  # every regime occurs: a meaningful comparison
     np.testing.assert_array_equal(fast.last_outside, slow.last_outside)
     np.testing.assert_array_equal(fast.switches, slow.switches)
     np.testing.assert_array_equal(fast.max_abs_u, slow.max_abs_u)
@@ -515,14 +515,14 @@ def test_the_kernel_tracker_matches_the_scalar_tracker_sample_for_sample(relay, 
         flip = rng.random(s.shape) < 0.05
         u[flip] = rng.choice([-1.0, 0.0, 1.0], size=flip.sum())
     window = 37
-    codes = np.array([Regime.UNKNOWN, Regime.REACHING, Regime.SLIDING, Regime.TWISTING],
-                     dtype=np.int8)
+    codes = np.array([Regime.UNKNOWN, Regime.REACHING, Regime.SLIDING, Regime.TWISTING,
+                      Regime.TIME_OPTIMAL], dtype=np.int8)
     got = kernels.tracker_series(np.ascontiguousarray(s.T), np.ascontiguousarray(u.T, np.int64),
                                  window, DEFAULT_HOLD_FACTOR, s_floor, codes)
     for i in range(s.shape[0]):
         want = regime_series(s[i], u[i], window=window, s_floor=s_floor)
         np.testing.assert_array_equal(got[:, i], want, err_msg=f"trajectory {i}")
-    assert len(set(got.ravel().tolist())) == 4
+    assert len(set(got.ravel().tolist())) == 5
 
 
 def test_the_kernels_exp_is_within_one_ulp_of_libm():

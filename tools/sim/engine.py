@@ -708,9 +708,6 @@ def _batch_kernel(run: _Run) -> _Out:
         enc_beta = -math.expm1(-dt / enc.filter_tau_s)
     hist = np.empty((n_steps + 1, n) if run.regime else (0, 0), dtype=np.int8)
     rec = np.empty((len(_RECORDED), n_steps + 1, n) if run.record else (0, 0, 0))
-    codes = np.array(
-        [Regime.UNKNOWN, Regime.REACHING, Regime.SLIDING, Regime.TWISTING], dtype=np.int8
-    )
     last_out = np.empty(n, dtype=np.int64)
     switches = np.empty(n, dtype=np.int64)
     any_u = np.empty(n, dtype=bool)
@@ -738,10 +735,10 @@ def _batch_kernel(run: _Run) -> _Out:
         float(dt),
         float(run.tol),
         run.regime,
-        int(tracker.window),
+        int(tracker.switch_window),  # the rule constants and codes are otsm_rt.regime's
         float(tracker.hold_factor),
         float(tracker.s_floor),
-        codes,
+        kernels.regime_codes(),
         hist,
         run.record,
         rec,

@@ -15,7 +15,8 @@ The regime classification is :class:`otsm_rt.regime.RegimeTrackerBatch`'s (so th
 :class:`~otsm_rt.regime.RegimeTracker`'s), per lane; the tests check it sample for sample
 against both.  The regime codes are an argument, not globals: numba freezes globals into the
 cached machine code, and its cache, keyed on this file, would not see a change in
-:class:`~otsm_rt.regime.Regime`.
+:class:`~otsm_rt.regime.Regime` (:func:`regime_codes` builds them from it); so are the rule
+constants, the tracker's switch window and hold factor.
 
 Importing this module imports numba and compiles nothing; the first call loads the machine
 code cached in ``__pycache__`` or compiles it there (about a second).
@@ -28,7 +29,9 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["run", "tracker_series", "exp_neg", "ENCODER_VELOCITY", "BLOCK"]
+from otsm_rt.regime import Regime, default_switch_window
+
+__all__ = ["run", "tracker_series", "regime_codes", "exp_neg", "ENCODER_VELOCITY", "BLOCK"]
 
 BLOCK = 128
 """Trajectories advanced together, tick by tick (their state, ~30 kB, stays in L1)."""
@@ -81,8 +84,8 @@ def _tracker_state(n: int) -> tuple:
 
 
 @numba.njit(inline="always")
-def _tracker_reset(ti: tuple, tf: tuple, j: int, window: int) -> None:
-    ti[_SINCE][j] = window
+def _tracker_reset(ti: tuple, tf: tuple, j: int, switch_window: int) -> None:
+    ti[_SINCE][j] = switch_window
     ti[_SIGN][j] = 0
     ti[_REACHED][j] = 0
     ti[_SEG_LEN][j] = 0
@@ -100,14 +103,16 @@ def _tracker_update(
     j: int,
     s: float,
     sj: int,  # sign(s) (0 at 0 and NaN)
+    uj: int,  # sign(u)
     switched: bool,  # u changed between non-zero signs at this sample
-    window: int,
-    hold_factor: float,
+    switch_window: int,
+    growth: float,  # hold_factor - 1
     s_floor: float,
     r_unknown: np.int8,
     r_reaching: np.int8,
     r_sliding: np.int8,
     r_twisting: np.int8,
+    r_time_optimal: np.int8,
 ) -> np.int8:
     """:meth:`RegimeTrackerBatch.update_signs` for lane ``j``: the regime of this sample.
 
@@ -117,7 +122,7 @@ def _tracker_update(
     runs several times slower); LLVM inlines it."""
     a = abs(s)
     cross = sj * ti[_SIGN][j] < 0  # a change between non-zero signs of s
-    since = 0 if switched else min(ti[_SINCE][j] + 1, window)
+    since = 0 if switched else min(ti[_SINCE][j] + 1, switch_window)
     seg_len = ti[_SEG_LEN][j] + 1
     gap = ti[_GAP][j]
     departed = ti[_DEPARTED][j]
@@ -128,7 +133,7 @@ def _tracker_update(
     shrank = np.int64((gap == 0) | (seg_len <= gap) | (departed == 0))
     shrinking = shrank if cross else ti[_SHRINKING][j]
     gap = (seg_len if departed != 0 else 0) if cross else gap
-    ref = (a + prev_a) * hold_factor  # == hold * |s - s_prev| at a crossing
+    ref = (a + prev_a) * growth + a  # the hold band |s_c| + (hold_factor - 1)*|s - s_prev|
     ref = s_floor if ref < s_floor else ref  # np.maximum(ref, s_floor)
     tf[_SEG_REF][j] = ref if cross else seg_ref
     departed = 0 if cross else (departed | np.int64((reached != 0) & (a > seg_ref)))
@@ -141,36 +146,71 @@ def _tracker_update(
     ti[_SHRINKING][j] = shrinking
     ti[_DEPARTED][j] = departed
     ti[_REACHED][j] = reached
-    # the classification (departed implies reached)
+    # the classification (departed implies reached; "held" = reached and not departed):
+    #   held, after a departed segment, not longer than it -> TWISTING (provisional)
+    #   else held and (u switched in the switch window or s on 0) -> SLIDING
+    #   else held and u != 0 -> TIME_OPTIMAL, else held -> UNKNOWN
+    #   departed and (no previous gap or shrinking and not longer) -> TWISTING
+    #   departed, longer, |s| decreasing -> REACHING, else UNKNOWN
+    short = (shrinking != 0) & (seg_len <= gap)
     on = (sj == 0) if s_floor == 0.0 else (a <= s_floor)
-    held = r_sliding if (since < window) | on else r_unknown
-    twist = (gap == 0) | ((shrinking != 0) & (seg_len <= gap))
-    gone = r_twisting if twist else (r_reaching if a < prev_a else r_unknown)
+    ride = r_time_optimal if uj != 0 else r_unknown
+    held = r_sliding if (since < switch_window) | on else ride
+    held = r_twisting if (gap > 0) & short else held
+    gone = r_twisting if (gap == 0) | short else (r_reaching if a < prev_a else r_unknown)
     r = r_reaching if reached == 0 else (held if departed == 0 else gone)
     nan = s != s  # NaN: no information, keep the last valid |s|
     tf[_PREV_A][j] = prev_a if nan else a
     return r_unknown if nan else r
 
 
-@numba.njit(cache=True, nogil=True)
+def regime_codes() -> np.ndarray:
+    """The kernel's ``codes`` argument: UNKNOWN, REACHING, SLIDING, TWISTING, TIME_OPTIMAL as
+    :class:`~otsm_rt.regime.Regime` numbers them (int8)."""
+    return np.array([Regime.UNKNOWN, Regime.REACHING, Regime.SLIDING, Regime.TWISTING,
+                     Regime.TIME_OPTIMAL], dtype=np.int8)
+
+
 def tracker_series(
     s: np.ndarray,  # (steps, n) float64
     us: np.ndarray,  # (steps, n) int64 sign of u
     window: int,
     hold_factor: float,
     s_floor: float,
-    codes: np.ndarray,
+    codes: np.ndarray | None = None,
+    switch_window: int | None = None,
 ) -> np.ndarray:
     """The kernel's regime tracker alone over given ``s`` and ``sign(u)`` (for the tests:
-    against :func:`otsm_rt.regime.regime_series` on arbitrary input, zeros and NaN)."""
+    against :func:`otsm_rt.regime.regime_series` on arbitrary input, zeros and NaN), with the
+    switch window :class:`~otsm_rt.regime.RegimeTracker` derives from ``window`` by default
+    and the codes of :func:`regime_codes` by default."""
+    codes = regime_codes() if codes is None else np.asarray(codes, dtype=np.int8)
+    if codes.shape != (len(Regime),):
+        raise ValueError(f"codes must hold the {len(Regime)} regimes, got {codes!r}")
+    if switch_window is None:
+        switch_window = default_switch_window(window)
+    return _tracker_series(s, us, int(switch_window), float(hold_factor), float(s_floor), codes)
+
+
+@numba.njit(cache=True, nogil=True)
+def _tracker_series(
+    s: np.ndarray,
+    us: np.ndarray,
+    switch_window: int,
+    hold_factor: float,
+    s_floor: float,
+    codes: np.ndarray,
+) -> np.ndarray:
     steps, n = s.shape
-    r_unknown, r_reaching, r_sliding, r_twisting = codes[0], codes[1], codes[2], codes[3]
+    r_unknown, r_reaching, r_sliding = codes[0], codes[1], codes[2]
+    r_twisting, r_time_optimal = codes[3], codes[4]
+    growth = hold_factor - 1.0
     ti = _tracker_state(n)
     tf = (np.empty(n), np.empty(n))
     u_last = np.zeros(n, np.int64)
     out = np.empty((steps, n), np.int8)
     for j in range(n):
-        _tracker_reset(ti, tf, j, window)
+        _tracker_reset(ti, tf, j, switch_window)
     for k in range(steps):
         for j in range(n):
             sk = s[k, j]
@@ -178,8 +218,9 @@ def tracker_series(
             uj = us[k, j]
             switched = uj * u_last[j] < 0
             u_last[j] = uj if uj != 0 else u_last[j]
-            out[k, j] = _tracker_update(ti, tf, j, sk, sj, switched, window, hold_factor,
-                                        s_floor, r_unknown, r_reaching, r_sliding, r_twisting)
+            out[k, j] = _tracker_update(ti, tf, j, sk, sj, uj, switched, switch_window, growth,
+                                        s_floor, r_unknown, r_reaching, r_sliding, r_twisting,
+                                        r_time_optimal)
     return out
 
 
@@ -207,10 +248,10 @@ def run(
     dt: float,
     tol: float,
     track: bool,  # run the regime tracker into `hist`
-    window: int,
+    switch_window: int,  # the tracker's (RegimeTracker.switch_window)
     hold_factor: float,
     s_floor: float,
-    codes: np.ndarray,  # (4,) int8: UNKNOWN, REACHING, SLIDING, TWISTING
+    codes: np.ndarray,  # (5,) int8: regime_codes()
     hist: np.ndarray,  # (steps + 1, n) int8 if track
     record: bool,
     rec: np.ndarray,  # (10, steps + 1, n) if record: x v x1 x2 x1_meas x2_meas s u u_applied xi
@@ -225,7 +266,9 @@ def run(
     n = x.size
     n_steps = x_ref.size - 1
     n_post = xi_post.shape[0]
-    r_unknown, r_reaching, r_sliding, r_twisting = codes[0], codes[1], codes[2], codes[3]
+    r_unknown, r_reaching, r_sliding = codes[0], codes[1], codes[2]
+    r_twisting, r_time_optimal = codes[3], codes[4]
+    growth = hold_factor - 1.0
     half_dt = 0.5 * dt
     ideal_enc = enc_cpu == 0.0 and enc_velocity == 0
     B = BLOCK
@@ -266,7 +309,7 @@ def run(
             nsw[j] = 0
             anyu[j] = 0
             last[j] = -1
-            _tracker_reset(ti, tf, j, window)
+            _tracker_reset(ti, tf, j, switch_window)
             force[j] = fr_f0
             fxp[j] = 0.0
         emx, emv = (px, pv) if ideal_enc else (xm, vm)
@@ -317,8 +360,8 @@ def run(
             if track:
                 for j in range(m):
                     hist[k, i0 + j] = _tracker_update(
-                        ti, tf, j, ss[j], sg[j], sw[j] != 0, window, hold_factor, s_floor,
-                        r_unknown, r_reaching, r_sliding, r_twisting,
+                        ti, tf, j, ss[j], sg[j], us[j], sw[j] != 0, switch_window, growth,
+                        s_floor, r_unknown, r_reaching, r_sliding, r_twisting, r_time_optimal,
                     )
             # 4. perturbation (the numpy path's order of additions)
             xt = xi_pre[k]
