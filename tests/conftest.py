@@ -5,6 +5,7 @@ Plain helpers live in ``tests/support`` (tests import those, never this file).
 
 from __future__ import annotations
 
+import logging
 import os
 
 import pytest
@@ -43,3 +44,15 @@ def transport(request: pytest.FixtureRequest) -> Transport:
     only the virtual one). A test that only makes sense on one of them narrows it with
     ``@pytest.mark.parametrize("transport", [VIRTUAL], indirect=True)``."""
     return Transport.of(request.param)
+
+
+@pytest.fixture(autouse=True)
+def _restore_logging():
+    """A daemon's main() installs its log handler on the root logger; do not leak it into other tests."""
+    root = logging.getLogger()
+    before, level = list(root.handlers), root.level
+    yield
+    for h in list(root.handlers):
+        if h not in before:
+            root.removeHandler(h)
+    root.setLevel(level)

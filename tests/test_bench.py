@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from support.guest import GUEST_TOL
+from support.bench import CALM, RUN_TIMEOUT_S, report_of, run_bench
 
 from otsm_rt.config import load_scenario
 from otsm_rt.log import format_fields
@@ -50,23 +50,6 @@ REPO = Path(__file__).resolve().parent.parent
 DIST_KEYS = ("p50", "p99", "p999", "max")
 REQUIRED = ("settling_time_s", "final_abs_x1", "reaction_latency_us", "period_lateness_us",
             "missed_periods", "rejected_frames", "mcap")
-RUN_TIMEOUT_S = 300  # a hung bench fails the test instead of hanging CI (not a timing check)
-
-
-def run_bench(*argv: str, cwd: Path = REPO) -> subprocess.CompletedProcess[str]:
-    """``otsm-bench ARGV`` as a process (as a user runs it); stdout/stderr captured."""
-    env = dict(os.environ)
-    env.pop("OTSM_BENCH_PROGRESS", None)
-    return subprocess.run([sys.executable, "-m", "otsm_tools.bench", *argv], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
-
-
-def report_of(proc: subprocess.CompletedProcess[str]) -> dict:
-    lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
-    assert len(lines) == 1, f"--json must print exactly one line:\n{proc.stdout}\n{proc.stderr}"
-    return json.loads(lines[0])
-
-
 def start_bench(*argv: str) -> subprocess.Popen[str]:
     env = dict(os.environ)
     env.pop("OTSM_BENCH_PROGRESS", None)
@@ -734,16 +717,6 @@ def test_sigterm_stops_a_virtual_run_in_order(tmp_path: Path) -> None:
 
 
 # ====================================================================== SocketCAN (vcan)
-# The guest has one CPU and is itself a process on a busy host: it sometimes stalls for tens of
-# milliseconds, and now and then (measured: ~1 in 10 two-second runs) the stall hits the plant
-# and not the controller, so the strict 3-period feedback timeout latches FEEDBACK_TIMEOUT. Here
-# the point is the bench and its report, not the watchdog (tests/test_integration_vcan.py
-# tests that), so both timeouts are raised explicitly -- the bench's own --set path.
-# The same stalls push the axis out of the default band (support/guest.py).
-CALM = ("--set", "controller.watchdog.feedback_timeout_periods=100",
-        "--set", "controller.watchdog.max_feedback_age_periods=100",
-        "--set", "plant.command_timeout_periods=100",
-        "--set", "plant.stale_command_periods=16", *GUEST_TOL)
 
 
 def _check_trace(mcap: Path, report: dict) -> None:

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_trace_helpers import T0_NS
+from support.traces import T0_NS
 
 from otsm_rt import codec
 from otsm_rt.codec import AliveCounter

@@ -11,7 +11,6 @@ reason except where feedback loss is the point of the test.
 
 from __future__ import annotations
 
-import logging
 import math
 import os
 import signal
@@ -48,18 +47,6 @@ M, U, DT = 0.1, 1.0, 1e-3
 # Lock-step plant: the loop's wall-clock timeout must not depend on this machine's speed.
 CALM = ["axis.node_id=9", "watchdog.feedback_timeout_periods=200",
         "watchdog.max_feedback_age_periods=200"]
-
-
-@pytest.fixture(autouse=True)
-def _restore_logging():
-    """main() installs its log handler on the root logger; do not leak it into other tests."""
-    root = logging.getLogger()
-    before, level = list(root.handlers), root.level
-    yield
-    for h in list(root.handlers):
-        if h not in before:
-            root.removeHandler(h)
-    root.setLevel(level)
 
 
 class DoubleIntegrator:

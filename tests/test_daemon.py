@@ -11,7 +11,6 @@ from types import SimpleNamespace
 
 import can
 import pytest
-from test_controller_process import _restore_logging  # noqa: F401 (autouse: main() logs)
 
 from otsm_rt import cli as controller_cli
 from otsm_rt import daemon, rt

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from support.signals import random_walks as _random_walks
 
 from otsm_rt import codec, laws
 from otsm_rt.config import ControllerConfig, LawConfig, SetpointConfig
@@ -352,20 +353,6 @@ def test_tracker_rejects_bad_parameters():
         RegimeTracker(window=1)
     with pytest.raises(ValueError, match="hold_factor"):
         RegimeTracker(hold_factor=0.5)
-
-
-def _random_walks(seed, n, length):
-    """s sequences mixing reaching, chatter, twisting-like swings, exact zeros and NaN."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        steps = rng.normal(size=length) * rng.choice([1e-4, 1e-2, 1e-1], size=length)
-        drift = -np.sign(np.cumsum(steps)) * rng.random() * 0.02
-        s = np.cumsum(steps + drift) + rng.normal() * 0.1
-        s[rng.random(length) < 0.01] = 0.0
-        s[rng.random(length) < 0.005] = np.nan
-        out.append(s)
-    return np.array(out)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -3,18 +3,7 @@ imported everything the other tests use, so its ``sys.modules`` proves nothing).
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
-REPO = Path(__file__).resolve().parent.parent
-
-
-def modules_after(code: str) -> set[str]:
-    """``sys.modules`` of a new interpreter after running *code*."""
-    r = subprocess.run([sys.executable, "-c", f"{code}\nimport sys\nprint(*sorted(sys.modules))"],
-                       cwd=REPO, capture_output=True, text=True, timeout=120, check=True)
-    return set(r.stdout.split())
+from support.interp import modules_after
 
 
 def test_the_controller_daemon_does_not_load_numpy():

@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 
 import pytest
-from test_trace_helpers import NS, T0_NS, controller_run, scenario_config, write_trace
+from support.traces import NS, T0_NS, controller_run, scenario_config, write_trace
 
 from otsm_rt import codec
 from otsm_rt.codec import ControlCmd, Target

@@ -504,7 +504,7 @@ def test_the_kernel_tracker_matches_the_scalar_tracker_sample_for_sample(relay, 
     """The kernel's regime tracker on arbitrary s (exact zeros, NaN) and u, not only on what
     a simulation produces: the same regime as RegimeTracker at every sample."""
     _numba_or_skip()
-    from test_laws import _random_walks
+    from support.signals import random_walks as _random_walks
 
     from otsm_tools.sim import kernels
 
@@ -577,7 +577,7 @@ def test_auto_picks_the_kernel_where_numba_is_installed(monkeypatch):
 def test_the_simulator_imports_numba_only_when_a_batch_runs():
     """The kernel's import (numba, ~0.3 s) is paid by the first batch, not by every process
     that imports the simulator or its CLI."""
-    from test_layers import modules_after
+    from support.interp import modules_after
 
     mods = modules_after("import otsm_tools.sim.engine, otsm_tools.sim.cli")
     assert "otsm_tools.sim.engine" in mods

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_systemd_units import one, parse_unit, svc
+from support.units import one, parse_unit, svc
 
 from otsm_rt import log as olog
 from otsm_rt import rt

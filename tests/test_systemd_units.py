@@ -20,13 +20,13 @@ from pathlib import Path
 
 import pytest
 import yaml
+from support.units import UNITS, one, parse_unit, svc
 
 from otsm_rt import rt
 from otsm_rt.sdnotify import Notifier
 from otsm_tools.deploy import units as install_units
 
 REPO = Path(__file__).resolve().parent.parent
-UNITS = REPO / "systemd"
 SERVICES = ("otsm-controller@.service", "otsm-plant-emulator.service",
             "otsm-trace-record.service")
 RT_SERVICES = ("otsm-controller@.service", "otsm-plant-emulator.service")
@@ -34,39 +34,6 @@ CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 
 # ---------------------------------------------------------------- helpers
-def parse_unit(path: Path) -> dict[str, dict[str, list[str]]]:
-    """systemd unit-file syntax: [Section], Key=Value (repeatable), # ; comments, \\ continuation."""
-    sections: dict[str, dict[str, list[str]]] = {}
-    current = None
-    pending = ""
-    for raw in path.read_text().splitlines():
-        line = pending + raw.strip() if pending else raw.strip()
-        pending = ""
-        if not line or line[0] in "#;":
-            continue
-        if line.endswith("\\"):
-            pending = line[:-1] + " "
-            continue
-        if line.startswith("[") and line.endswith("]"):
-            current = sections.setdefault(line[1:-1], {})
-            continue
-        assert current is not None, f"{path}: assignment outside a section: {line}"
-        key, sep, value = line.partition("=")
-        assert sep, f"{path}: not an assignment: {line}"
-        current.setdefault(key.strip(), []).append(value.strip())
-    return sections
-
-
-def svc(name: str) -> dict[str, list[str]]:
-    return parse_unit(UNITS / name)["Service"]
-
-
-def one(section: dict[str, list[str]], key: str) -> str:
-    values = section.get(key)
-    assert values, f"{key}= is not set"
-    return values[-1]
-
-
 def words(section: dict[str, list[str]], key: str) -> set[str]:
     """Merged list setting (an empty assignment resets, as systemd does)."""
     out: set[str] = set()

@@ -21,8 +21,8 @@ import can
 import jsonschema
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
+from support.traces import NS, T0_NS, closed_loop, write_trace
 from support.transport import Transport
-from test_trace_helpers import NS, T0_NS, closed_loop, write_trace
 
 from otsm_rt import codec, laws
 from otsm_rt.codec import AliveCounter, MsgType

@@ -15,7 +15,7 @@ from typing import Any
 
 import can
 import pytest
-from test_trace_helpers import NS, T0_NS, closed_loop
+from support.traces import NS, T0_NS, closed_loop
 
 from otsm_rt import codec
 from otsm_rt.codec import AliveCounter
@@ -248,7 +248,7 @@ def test_report_tells_the_recorders_holes_from_faults_on_the_wire(tmp_path: Path
 
 
 def test_report_latency_per_axis_names_the_worst(tmp_path: Path, capsys) -> None:
-    from test_trace_helpers import write_trace
+    from support.traces import write_trace
 
     p = tmp_path / "axes.mcap"
     frames = closed_loop(0.2, node=0, latency_s=0.0003) + closed_loop(

@@ -17,8 +17,8 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from support.traces import NS, T0_NS, closed_loop, write_trace
 from support.transport import VCAN_CHANNEL, virtual_channel
-from test_trace_helpers import NS, T0_NS, closed_loop, write_trace
 
 from otsm_rt import codec
 from otsm_rt.codec import AliveCounter

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from test_bench import CALM, REPO, RUN_TIMEOUT_S, report_of, run_bench
+from support.bench import CALM, REPO, RUN_TIMEOUT_S, report_of, run_bench
 
 from otsm_rt.config import load_scenario, to_dict
 

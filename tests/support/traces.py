@@ -68,7 +68,7 @@ def closed_loop(seconds: float = 1.0, *, node: int = 0, alpha: float = 0.6, mass
 
 def make_reference_fixtures(out_dir: Path) -> None:
     """(Re)generate tests/files/traces/: ``python -c "import sys; sys.path.insert(0, 'tests');
-    import test_trace_helpers as h; h.make_reference_fixtures(h.Path('tests/files/traces'))"``
+    import support.traces as h; h.make_reference_fixtures(h.Path('tests/files/traces'))"``
     (from the checkout). Only when the trace format changes on purpose."""
     from mcap.records import Chunk
     from mcap.stream_reader import StreamReader
