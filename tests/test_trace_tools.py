@@ -175,17 +175,17 @@ def test_export_candump_and_csv(tmp_path: Path, capsys) -> None:
     assert len(back) == len(frames) and bytes(back[5].data) == bytes(frames[5][1].data)
     # csv of raw frames with the gate's verdict
     csv_out = tmp_path / "raw.csv"
-    assert trace.main(["export", str(p), "--format", "csv", "--out", str(csv_out)]) == 0
+    assert trace.main(["export", str(p), "--format", "csv-verdict", "--out", str(csv_out)]) == 0
     rows = list(csv.DictReader(csv_out.open()))
     assert len(rows) == len(frames)
     assert rows[-1]["verdict"] == "BAD_CRC" and rows[0]["verdict"] == "ok"
     assert rows[0]["type"] == "Encoder"
     # csv of one decoded topic: its fields as columns
-    assert trace.main(["export", str(p), "--format", "csv", "--topic", "/axis0/encoder"]) == 0
+    assert trace.main(["export", str(p), "--format", "csv-verdict", "--topic", "/axis0/encoder"]) == 0
     enc_rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
     assert len(enc_rows) == 50
     assert {"time_s", "position", "velocity", "x1", "x2", "s", "counter"} <= set(enc_rows[0])
-    assert trace.main(["export", str(p), "--format", "csv", "--topic", "/nope"]) == 2
+    assert trace.main(["export", str(p), "--format", "csv-verdict", "--topic", "/nope"]) == 2
     assert "no messages on topic" in capsys.readouterr().err
 
 

@@ -13,6 +13,9 @@ Subcommands (``otsm-trace <cmd> --help`` for the options):
   ``export`` csv or candump log;
 * ``recover`` a file its recorder did not finish (SIGKILL, power loss) -> a complete, indexed
   MCAP with every message up to the last complete chunk.
+* ``convert`` MCAP <-> any python-can log format (``.log`` candump -L, ``.asc``, ``.blf``,
+  ``.trc``, ``.csv``), by suffix -- every reader above also takes those logs
+  (:mod:`otsm_tools.trace.source`);
 * ``dbc``     a DBC for several axes -- see :mod:`otsm_tools.trace.dbc`.
 
 Exit status: 0 success, 1 runtime failure, 2 bad input (missing/not-MCAP file, bad option,
@@ -30,7 +33,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any
 
-from otsm_tools.trace.mcap_io import DEFAULT_CHUNK_SIZE, TraceError, TraceReader
+from otsm_tools.trace.mcap_io import DEFAULT_CHUNK_SIZE, TraceError
 
 PROG = "otsm-trace"
 
@@ -112,6 +115,20 @@ def cmd_record(args: argparse.Namespace) -> int:
         except (TraceError, ValueError) as exc:
             _err(str(exc))
             return 2
+        live = None
+        if args.live is not None:
+            from otsm_tools.trace.live import LiveServer, LiveUnavailable
+
+            try:
+                live = LiveServer(args.live_host, args.live)
+            except (LiveUnavailable, OSError) as exc:
+                rec.writer.abort()
+                _err(str(exc))
+                return 2
+            rec.writer.attach_tap(live)
+            print(f"{PROG} record: live view on {live.url()} (Foxglove: Open connection -> "
+                  "Foxglove WebSocket; layout config/foxglove-layout.json)", file=sys.stderr,
+                  flush=True)
         notify = tr.notifier()
         print(f"{PROG} record: {interface} {channel} -> {args.out}"
               + (f" for {args.duration:g} s" if args.duration else " until SIGINT/SIGTERM"),
@@ -121,7 +138,12 @@ def cmd_record(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
         if notify is not None:
             notify.ready(f"recording {channel} -> {args.out}")
-        result = rec.run()
+        try:
+            result = rec.run()
+        finally:
+            if live is not None:
+                live.close()
+                print(f"{PROG} record: {live.summary()}", file=sys.stderr, flush=True)
         if notify is not None:
             notify.stopping(result.summary())
     finally:
@@ -182,9 +204,18 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from otsm_tools.trace.plot import paper_plots
 
     try:
+        cfg = None
+        if args.config:
+            from otsm_rt import config
+
+            cfg = config.load_controller_config(args.config)
+        from otsm_tools.trace.source import NO_METADATA_NOTE, is_mcap, log_suffix
+
+        if log_suffix(args.trace) and not is_mcap(args.trace):
+            print(f"{PROG} plot: note: {NO_METADATA_NOTE}", file=sys.stderr)
         paths = paper_plots(args.trace, args.out, node=args.node, alpha=args.alpha,
-                            zoom=args.zoom, progress=_progress(args))
-    except ValueError as exc:
+                            zoom=args.zoom, progress=_progress(args), config=cfg)
+    except (ValueError, OSError) as exc:
         _err(str(exc))
         return 2
     for p in paths:
@@ -221,7 +252,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def info_dict(path: str | Path, progress: bool | None = None) -> dict[str, Any]:
     """Channels (topic, schema, count, first/last), duration, metadata and file integrity."""
-    reader = TraceReader(path, progress=progress)
+    from otsm_tools.trace.source import NO_METADATA_NOTE, open_trace, trace_recording_state
+
+    reader = open_trace(path, progress=progress)
     st = reader.scan()
     channels = []
     t0 = t1 = None
@@ -237,11 +270,12 @@ def info_dict(path: str | Path, progress: bool | None = None) -> dict[str, Any]:
             "count": ch.count,
             "rate_hz": round((ch.count - 1) / span, 3) if ch.count > 1 and span > 0 else None,
         })
-    from otsm_tools.trace.integrity import recording_state
-
-    rec = recording_state(reader.metadata, st.truncated)
+    rec = trace_recording_state(reader)
+    is_log = getattr(reader, "is_log", False)
     return {
         "path": str(path),
+        "format": reader.format if is_log else "mcap",
+        "note": NO_METADATA_NOTE if is_log else "",
         "bytes": st.file_bytes,
         "recording": rec.label(),
         "recording_complete": rec.complete,
@@ -275,6 +309,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     state = "complete" if info["complete"] else f"TRUNCATED: {info['detail']}"
     print(f"file:     {info['path']} ({info['bytes']} bytes, {info['chunks']} chunks, {state})")
     print(f"recording: {info['recording']}")
+    if info["note"]:
+        print(f"note:     {info['note']}")
     if info["truncated"]:
         print(f"hint:     `{PROG} recover {info['path']} OUT.mcap` rewrites what it holds as a "
               "complete, indexed MCAP that every MCAP reader opens")
@@ -337,14 +373,29 @@ def candump_line(t_ns: int, channel: str, msg: Any) -> str:
 
 def export(path: str, fmt: str, out: IO[str], topic: str | None = None,
            channel: str | None = None, progress: bool | None = None) -> int:
-    """Write ``path`` as csv or candump to ``out``; returns the number of rows/lines."""
+    """Write ``path`` to ``out`` as python-can CSV (``csv``), a candump log, or a CSV of raw
+    frames with the gate's verdict per frame (``csv-verdict``; with ``topic``: the fields of one
+    decoded topic); returns the number of rows/lines."""
     from otsm_tools.trace.frames import Gate, iter_raw
+    from otsm_tools.trace.source import open_trace
 
-    reader = TraceReader(path, progress=progress)
+    reader = open_trace(path, progress=progress)
     n = 0
+    if fmt == "csv":
+        if topic:
+            raise ValueError("--topic applies to --format csv-verdict only")
+        import can
+
+        w_pc = can.CSVWriter(out)  # python-can's CSV: can.CSVReader / can.LogReader read it
+        for t_ns, msg in iter_raw(reader):
+            msg.timestamp = t_ns / 1e9
+            w_pc.on_message_received(msg)
+            n += 1
+        out.flush()
+        return n
     if fmt == "candump":
         if topic:
-            raise ValueError("--topic applies to --format csv only")
+            raise ValueError("--topic applies to --format csv-verdict only")
         chan = channel
         for t_ns, msg in iter_raw(reader):
             if chan is None:
@@ -410,6 +461,24 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------------- convert
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    from otsm_tools.trace import record as tr
+    from otsm_tools.trace.convert import convert
+
+    try:
+        configs = [tr.load_config_file(f) for f in args.config or []]
+        res = convert(args.trace, args.out, configs=configs, progress=_progress(args))
+    except (tr.RecordConfigError, ValueError) as exc:
+        _err(str(exc))
+        return 2
+    print(f"{PROG} convert: {res.frames} frames, {res.source} ({res.source_format}) -> "
+          f"{res.out} ({res.out_format})", file=sys.stderr)
+    return 0
+
+
 # ----------------------------------------------------------------------------------- main
 
 
@@ -461,6 +530,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the normal scheduling policy (the recorder may then be starved "
                    "by SCHED_FIFO loops; losses are counted)")
     r.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    r.add_argument("--live", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="also serve every channel over the Foxglove WebSocket protocol on PORT "
+                   "(default 8765; needs otsm-rt[live]); a slow or absent client loses live "
+                   "messages (counted), never recorded ones")
+    r.add_argument("--live-host", default="127.0.0.1",
+                   help="address the live view binds to (default %(default)s: this host only)")
     r.add_argument("--self-test-rate", type=float, help=argparse.SUPPRESS)
     r.add_argument("--self-test-count", type=int, help=argparse.SUPPRESS)
     r.set_defaults(func=cmd_record)
@@ -481,6 +556,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--alpha", type=float, help="switching curve alpha (default: recorded "
                     "controller config, else 0.6)")
     pl.add_argument("--zoom", type=float, help="half-width of the zoom window in x1")
+    pl.add_argument("--config", metavar="FILE", help="controller YAML to follow the set point "
+                    "with (default: the one recorded in the trace; a python-can log has none, "
+                    "so the shipped defaults)")
     common(pl)
     pl.set_defaults(func=cmd_plot)
 
@@ -509,15 +587,28 @@ def build_parser() -> argparse.ArgumentParser:
     common(rc)
     rc.set_defaults(func=cmd_recover)
 
-    e = sub.add_parser("export", help="csv or candump log")
+    e = sub.add_parser("export", help="python-can csv, candump log, or csv with verdicts")
     e.add_argument("trace")
-    e.add_argument("--format", choices=("csv", "candump"), required=True)
+    e.add_argument("--format", choices=("csv", "candump", "csv-verdict"), required=True,
+                   help="csv: python-can's CSV (can.CSVReader reads it); candump: can-utils "
+                   "log (candump -L); csv-verdict: raw frames with node, type, counter and the "
+                   "receive gate's verdict, or with --topic one decoded topic's fields")
     e.add_argument("--out", help="output file (default stdout)")
-    e.add_argument("--topic", help="csv of one decoded topic (e.g. /axis0/encoder) instead of "
+    e.add_argument("--topic", help="csv-verdict of one decoded topic (e.g. /axis0/encoder) instead of "
                    "raw frames")
     e.add_argument("--channel-name", help="channel in candump lines (default: the recorded one)")
     common(e)
     e.set_defaults(func=cmd_export)
+
+    cv = sub.add_parser("convert", help="MCAP <-> python-can log formats (.log .asc .blf "
+                        ".trc .csv), by suffix")
+    cv.add_argument("trace", help="input: MCAP or a python-can log")
+    cv.add_argument("out", help="output: .mcap or a python-can log suffix (.gz allowed)")
+    cv.add_argument("--config", action="append", metavar="FILE",
+                    help="controller/plant/scenario YAML for the derived fields when writing "
+                    "MCAP from a log (a log holds no configs; default: the shipped defaults)")
+    common(cv)
+    cv.set_defaults(func=cmd_convert)
 
     from otsm_tools.trace.dbc import add_parser as add_dbc_parser
 

@@ -86,8 +86,12 @@ def message_from_raw(d: dict[str, Any], t_ns: int) -> can.Message:
 
 
 def iter_raw(reader: Any) -> Iterator[tuple[int, can.Message]]:
-    """``(receive time ns, can.Message)`` for every ``/can/raw`` record, in file order."""
-    import json
+    """``(receive time ns, can.Message)`` for every ``/can/raw`` record, in file order
+    (a python-can log's frames as they are)."""
+    frames = getattr(reader, "frames", None)
+    if frames is not None:
+        yield from frames()
+        return
 
     from otsm_tools.trace.schemas import TOPIC_RAW
 

@@ -148,6 +148,16 @@ class TraceWriter:
         self.messages = 0
         self.chunks_flushed = 0
         self.closed = False
+        #: (channel id, topic, schema name, schema, metadata) of every channel, for a tap
+        self.channel_list: list[tuple[int, str, str, dict[str, Any], dict[str, str]]] = []
+        self._tap: Any = None
+
+    def attach_tap(self, tap: Any) -> None:
+        """Also hand every channel (``tap.add_channel``) and message (``tap.publish``, which must
+        not block) to ``tap`` -- the live view; channels registered so far are handed at once."""
+        for ch in self.channel_list:
+            tap.add_channel(*ch)
+        self._tap = tap
 
     def schema(self, name: str, schema: dict[str, Any]) -> int:
         """Register a jsonschema (once per name) and return its id."""
@@ -173,12 +183,18 @@ class TraceWriter:
                 topic, MessageEncoding.JSON, sid, dict(metadata or {})
             )
             self._channels[topic] = cid
+            entry = (cid, topic, schema_name, schema, dict(metadata or {}))
+            self.channel_list.append(entry)
+            if self._tap is not None:
+                self._tap.add_channel(*entry)
         return cid
 
     def write(self, channel_id: int, log_time_ns: int, data: bytes) -> None:
         """Add one message; a full chunk goes to the OS right away."""
         self._writer.add_message(channel_id, log_time_ns, data, log_time_ns, self.messages)
         self.messages += 1
+        if self._tap is not None:
+            self._tap.publish(channel_id, log_time_ns, data)
         self._pending += len(data) + MESSAGE_OVERHEAD
         if self._pending >= self.chunk_size:
             self.flush()

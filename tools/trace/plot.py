@@ -13,8 +13,8 @@ import numpy as np
 
 from otsm_rt.codec import MsgType
 from otsm_tools.trace.frames import Gate, iter_raw, recorded_sections
-from otsm_tools.trace.mcap_io import TraceReader
 from otsm_tools.trace.reference import ReferenceFollower
+from otsm_tools.trace.source import open_trace
 
 NS = 1_000_000_000
 
@@ -126,7 +126,7 @@ def load_run(path: str | Path, node: int | None = None, progress: bool | None = 
     ``cmd_t``/``force``, ``dbg_t``/``xi``/``applied``. Times are receive times in ns since the
     epoch; frames a receiver would drop (decode or sequence rejects) are left out.
     """
-    reader = TraceReader(path, progress=progress, warn=warn)
+    reader = open_trace(path, progress=progress, warn=warn)
     gate = Gate()
     # The reference needs the config, whose metadata may come anywhere in the file: keep the
     # frames that move it, in order, and follow them after the pass.
@@ -217,6 +217,7 @@ def paper_plots(
     zoom: float | None = None,
     progress: bool | None = None,
     warn: Any = None,
+    config: Any = None,
 ) -> list[Path]:
     """The paper's figure (:func:`otsm_tools.sim.plots.plot_scenario`, as `otsm-sim --plot`
     draws it) from a recorded run, in two files: the phase portrait with the switching curve and
@@ -224,7 +225,7 @@ def paper_plots(
     from otsm_rt import laws
     from otsm_tools.sim import plots
 
-    run = load_run(path, node, progress=progress, warn=warn)
+    run = load_run(path, node, progress=progress, warn=warn, config=config)
     cfg = run["config"] or _default_cfg(run["node"])
     law_cfg = cfg.law
     if alpha is not None:

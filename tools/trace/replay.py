@@ -21,8 +21,8 @@ import can
 import numpy as np
 
 from otsm_tools.trace.frames import iter_raw
-from otsm_tools.trace.mcap_io import TraceReader
 from otsm_tools.trace.report import summarize
+from otsm_tools.trace.source import open_trace
 
 NS = 1_000_000_000
 
@@ -69,7 +69,7 @@ class Frames:
 def load_frames(path: str | Path, ids: Iterable[int] | None = None,
                 progress: bool | None = None, warn: Any = None) -> Frames:
     wanted = set(ids) if ids is not None else None
-    reader = TraceReader(path, progress=progress, warn=warn)
+    reader = open_trace(path, progress=progress, warn=warn)
     t, ii, ee, rr, ff, dd, data = [], [], [], [], [], [], []
     err = skipped = 0
     for t_ns, msg in iter_raw(reader):

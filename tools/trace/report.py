@@ -50,9 +50,9 @@ import numpy as np
 from otsm_rt import codec
 from otsm_rt.codec import MsgType
 from otsm_tools.trace.frames import Gate, message_from_raw, recorded_sections
-from otsm_tools.trace.integrity import TOPIC_LOSS, recording_state
-from otsm_tools.trace.mcap_io import TraceReader
+from otsm_tools.trace.integrity import TOPIC_LOSS
 from otsm_tools.trace.schemas import TOPIC_RAW, TOPIC_SUFFIX, enum_name
+from otsm_tools.trace.source import NO_METADATA_NOTE, open_trace, trace_recording_state
 
 QUANTILES = (("p50", 50.0), ("p90", 90.0), ("p99", 99.0), ("p999", 99.9))
 DEFAULT_BITRATE = 1_000_000
@@ -131,7 +131,7 @@ def report_dict(
     With ``keep_series`` the dict also holds ``_series`` (numpy arrays for the plots); it is
     stripped by :func:`to_json`.
     """
-    reader = TraceReader(path, progress=progress, warn=warn)
+    reader = open_trace(path, progress=progress, warn=warn)
     gate = Gate()
     judge = gate.judge
     axes: dict[int, _Axis] = {}
@@ -342,7 +342,7 @@ def report_dict(
     per_all = np.concatenate(all_per) if all_per else np.zeros(0)
     worst = max(((a["reaction_latency_us"]["max"], n) for n, a in axes_out.items()
                  if a["reaction_latency_us"]["count"]), default=None)
-    rec_state = recording_state(reader.metadata, status.truncated)
+    rec_state = trace_recording_state(reader)
 
     # ---- bus load
     from otsm_tools.trace.busload import bus_load, frame_bits
@@ -364,6 +364,8 @@ def report_dict(
     out: dict[str, Any] = {
         "file": {
             "path": str(path),
+            "format": getattr(reader, "format", "") or "mcap",
+            "note": NO_METADATA_NOTE if getattr(reader, "is_log", False) else "",
             "complete": status.complete,
             "truncated": status.truncated,
             "detail": status.detail,
@@ -449,6 +451,8 @@ def format_text(rep: dict[str, Any]) -> str:
         lines.append(f"recorder losses: {rs['lost_marked']} frames in {rs['losses']} losses "
                      f"(first at {rs['first_loss_s']} s), {rs['recorder_gaps']} encoder gaps "
                      "span them: the recorder's holes, not counted as bus faults below")
+    if f.get("note"):
+        lines.append(f"{f['format']} log: {f['note']}")
     if rep.get("scenario"):
         lines.append(f"scenario: {rep['scenario'].get('name')}")
     head = f"{'':28s}{'count':>9s}{'p50':>10s}{'p90':>10s}{'p99':>10s}{'p99.9':>10s}{'max':>10s}"
