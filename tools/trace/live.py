@@ -6,14 +6,17 @@ every channel the trace gets is advertised with the same topic, JSON schema and 
 every message written to the file is offered to a bounded queue that a publisher thread feeds
 to the server. Offering never blocks: when the queue is full (a slow publisher) the message is
 dropped from the live view and counted (``dropped``), never from the file; the receive loop is
-not touched at all. The SDK's server keeps a bounded backlog per client and drops the oldest
+not touched at all, and the publisher thread runs at the normal policy, below the recorder's
+SCHED_FIFO threads. The SDK's server keeps a bounded backlog per client and drops the oldest
 messages for a client that cannot keep up (its own count, not ours).
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
+import os
 import threading
 import time
 from typing import Any
@@ -78,6 +81,9 @@ class LiveServer:
     # -- the publisher thread ---------------------------------------------------------------
 
     def _run(self) -> None:
+        # Under the recorder's SCHED_FIFO threads: the live view takes what CPU they leave.
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         q = self._q
         while not self._stop.is_set() or q:
             try:
