@@ -107,6 +107,9 @@ def test_info_and_plot_read_logs_and_say_what_they_lack(tmp_path: Path, capsys) 
     assert info["format"] == ".log" and info["recording_complete"] is False
     assert info["channels"][0]["count"] == sum(1 for _ in can.LogReader(str(log)))
     assert info["metadata"] == {}
+    from otsm_tools.trace.replay import load_frames
+
+    assert len(load_frames(log)) == info["channels"][0]["count"]  # replay reads logs too
     pytest.importorskip("matplotlib")
     assert trace.main(["plot", str(log), "--out", str(tmp_path / "p")]) == 0
     assert "shipped defaults" in capsys.readouterr().err

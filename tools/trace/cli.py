@@ -10,7 +10,7 @@ Subcommands (``otsm-trace <cmd> --help`` for the options):
 * ``plot``    the paper's phase portrait and time series from a run;
 * ``replay``  recorded frames back onto a bus with their original relative timing;
 * ``info``    channels, counts, duration, metadata, whether the recording is complete;
-  ``export`` csv or candump log;
+* ``export``  python-can CSV, candump log, or CSV with the receive gate's verdict per frame;
 * ``recover`` a file its recorder did not finish (SIGKILL, power loss) -> a complete, indexed
   MCAP with every message up to the last complete chunk.
 * ``convert`` MCAP <-> any python-can log format (``.log`` candump -L, ``.asc``, ``.blf``,
