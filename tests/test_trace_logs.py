@@ -14,8 +14,8 @@ from pathlib import Path
 
 import can
 import pytest
+from support.traces import closed_loop, write_trace
 from support.transport import VCAN_CHANNEL
-from test_trace_helpers import closed_loop, write_trace
 
 from otsm_tools.trace import cli as trace
 from otsm_tools.trace.frames import iter_raw
@@ -113,7 +113,8 @@ def test_info_and_plot_read_logs_and_say_what_they_lack(tmp_path: Path, capsys) 
     pytest.importorskip("matplotlib")
     assert trace.main(["plot", str(log), "--out", str(tmp_path / "p")]) == 0
     assert "shipped defaults" in capsys.readouterr().err
-    assert sorted(p.suffix for p in (tmp_path / "p").iterdir()) == [".png", ".png"]
+    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == [
+        "phase_portrait.png", "steady_state.png", "time_optimal.png", "time_series.png"]
     assert trace.main(["plot", str(log), "--out", str(tmp_path / "q"), "--config",
                        str(tmp_path / "missing.yaml")]) == 2
 
