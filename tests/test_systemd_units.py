@@ -503,3 +503,33 @@ def test_unwritable_target_exits_1(tmp_path):
 def test_root_must_exist(tmp_path):
     rc, _, err = run_install("--root", str(tmp_path / "nope"))
     assert rc == 2 and "--root" in err
+
+
+def test_axes_installs_one_config_per_axis_with_its_node_id(tmp_path):
+    from otsm_rt.config import load_controller_config
+
+    rc, out, err = run_install("--root", str(tmp_path), "--axes", "3")
+    assert rc == 0, err
+    shipped = (REPO / "config/controller.yaml").read_text()
+    for k in range(3):
+        cfg = tmp_path / f"etc/otsm/axis{k}.yaml"
+        assert load_controller_config(cfg).node_id == k
+        # only the node id differs from the shipped file: its comments stay
+        assert cfg.read_text() == shipped.replace("  node_id: 0", f"  node_id: {k}")
+    assert not (tmp_path / "etc/otsm/axis3.yaml").exists()
+    assert ("systemctl enable --now otsm-controller@axis0 otsm-controller@axis1 "
+            "otsm-controller@axis2") in out
+    # the one template unit serves every instance: installed once, unchanged
+    assert ((tmp_path / "etc/systemd/system/otsm-controller@.service").read_text().count(
+        "/etc/otsm/%i.yaml") >= 1)
+
+
+def test_axes_dry_run_and_bad_counts(tmp_path):
+    rc, out, _ = run_install("--root", str(tmp_path), "--axes", "2", "--bench", "--dry-run")
+    assert rc == 0 and list(tmp_path.iterdir()) == []
+    assert "axis1.yaml" in out and "axis2.yaml" not in out
+    rc, _, err = run_install("--root", str(tmp_path), "--axes", "2", "--bench")
+    assert rc == 0 and "emulates one axis" in err
+    for bad in (["--axes", "0"], ["--axes", "65"], ["--axes", "2", "--axis", "x"]):
+        rc, _, err = run_install("--root", str(tmp_path / "none"), *bad)
+        assert rc == 2 and "--ax" in err, (bad, err)

@@ -19,6 +19,13 @@ Where the bus comes from (``--bus``):
   are always the configured ones. The report lists every relaxed key under ``relaxed_timeouts``
   and counts, in ``bus_gaps``, the gaps the strict watchdogs would have tripped on.
 
+Several axes (``--axes N``): N plant emulators and N controllers, node ids 0..N-1, share the one
+channel with one recorder. Each axis runs the same scenario unless ``--set axisK.KEY=VALUE``
+overrides KEY for axis K only (e.g. ``--set axis2.plant.mass=0.2``); a plain ``--set KEY=VALUE``
+applies to every axis. The report gives a verdict per axis (``axes`` in ``--json``), one overall
+(every axis ok), and the bus load against a real classic-CAN wire at ``--bitrate``. A child that
+dies fails its own axis only; the others run on (a dead recorder still ends the run).
+
 Exit status: 0 clean run that settled (entered the band and stayed in it) with a complete
 trace; 1 the run failed (a child died, a latched controller fault, no trace, an incomplete
 trace, not settled or left the band again: the report says which); 2 bad command line, scenario or child
@@ -32,6 +39,7 @@ import argparse
 import json
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -50,6 +58,14 @@ EXIT_TERMINATED = 143
 
 WHY_GUEST = ("UML guest: one CPU with slow system calls stalls the loops for tens of ms under "
              "host load (correctness here, not timing); --strict-timeouts keeps it")
+
+#: The wire the bus load is judged against (classic CAN), and the load the report warns above:
+#: past ~70 % the lowest-priority frames of a classic bus start to wait for the wire.
+DEFAULT_BITRATE = 1_000_000.0
+BUS_LOAD_WARN_PERCENT = 70.0
+
+#: ``--set axisK.KEY=VALUE``: KEY for axis K only.
+AXIS_SET = re.compile(r"axis(\d+)\.(.+)", re.DOTALL)
 
 #: The two watchdog keys ``--bus virtual`` may relax (dotted scenario keys, as in --set).
 FEEDBACK_TIMEOUT_KEY = "controller.watchdog.feedback_timeout_periods"
@@ -98,7 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--no-plot", action="store_true", help="skip the PNG plots")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="scenario override, e.g. controller.law.alpha=0.5 (repeatable)")
+                   help="scenario override, e.g. controller.law.alpha=0.5 (repeatable); "
+                        "axisK.KEY=VALUE sets KEY for axis K only, e.g. axis2.plant.mass=0.2")
+    p.add_argument("--axes", type=int, default=1, metavar="N",
+                   help="axes on the bus: N plants + N controllers, node ids 0..N-1 [1]")
+    p.add_argument("--bitrate", type=float, default=DEFAULT_BITRATE, metavar="BIT/S",
+                   help="bit rate of the real classic-CAN wire the bus load is judged "
+                        "against [1000000]")
     p.add_argument("--plant-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for otsm-plant, e.g. --plant-arg=--drop=0.01")
     p.add_argument("--controller-arg", action="append", default=[], metavar="ARG",
@@ -154,7 +176,57 @@ def child_configs(args: argparse.Namespace, cpath: Path, ppath: Path) -> tuple[A
     return ccfg, pcfg
 
 
+def axis_sets(sets: list[str], n: int) -> list[list[str]]:
+    """Per axis, the ``--set`` overrides it runs with: the plain ones (every axis), then its own
+    ``axisK.`` ones (prefix removed), in command-line order within each group."""
+    common: list[str] = []
+    own: list[list[str]] = [[] for _ in range(n)]
+    for text in sets:
+        m = AXIS_SET.fullmatch(text.strip())
+        if m is None:
+            common.append(text)
+            continue
+        k = int(m.group(1))
+        if k >= n:
+            raise UsageError(f"--set {text!r}: axis{k} does not exist (--axes {n}: axis0.."
+                             f"axis{n - 1})")
+        own[k].append(m.group(2))
+    return [common + mine for mine in own]
+
+
+def axis_scenarios(args: argparse.Namespace) -> list[Any]:
+    """The scenario of each axis (``--set`` applied as :func:`axis_sets` says). With several
+    axes, axis K gets node id K on both sides unless its own ``--set`` says otherwise; node ids
+    must differ (two axes on one id would answer each other's frames)."""
+    from otsm_rt.config import load_scenario
+
+    n = args.axes
+    scenarios = []
+    for k, sets in enumerate(axis_sets(args.set, n)):
+        ids = [] if n == 1 else [f"controller.axis.node_id={k}", f"plant.axis.node_id={k}"]
+        scenarios.append(load_scenario(args.scenario, [*ids, *sets]))
+    seen: dict[int, int] = {}
+    for k, scn in enumerate(scenarios):
+        nid = scn.controller.node_id
+        if nid in seen:
+            raise UsageError(f"--set: axis{k} and axis{seen[nid]} both use node id {nid}")
+        seen[nid] = k
+    return scenarios
+
+
+def axis_args(args: argparse.Namespace, k: int) -> argparse.Namespace:
+    """*args* as axis *k* sees them: ``set`` holds its own effective overrides."""
+    return argparse.Namespace(**{**vars(args), "set": axis_sets(args.set, args.axes)[k]})
+
+
 def _check_args(args: argparse.Namespace) -> None:
+    if args.axes < 1:
+        raise UsageError(f"--axes: must be at least 1, got {args.axes}")
+    if not (math.isfinite(args.bitrate) and args.bitrate > 0):
+        raise UsageError(f"--bitrate: must be a positive number, got {args.bitrate}")
+    if args.axes > 1 and args.bus == "virtual":
+        raise UsageError("--axes: --bus virtual runs one axis only (use SocketCAN or the "
+                         "UML guest for several)")
     for flag, value in (("--duration", args.duration), ("--tol", args.tol),
                         ("--ready-timeout", args.ready_timeout)):
         if not (math.isfinite(value) and value > 0):
@@ -279,13 +351,15 @@ def main(argv: list[str] | None = None) -> int:
     # Validate everything on the host first: bad input fails fast, before any guest boots.
     import tempfile
 
-    from otsm_rt.config import ConfigError, load_scenario
+    from otsm_rt.config import ConfigError
 
     try:
         _check_args(args)
-        scenario = load_scenario(args.scenario, args.set)
+        scenarios = axis_scenarios(args)
+        scenario = scenarios[0]
         with tempfile.TemporaryDirectory(prefix="otsm-bench-") as tmp:
-            child_configs(args, *write_configs(scenario, Path(tmp), args.channel, "socketcan"))
+            for scn in scenarios:
+                child_configs(args, *write_configs(scn, Path(tmp), args.channel, "socketcan"))
         mode, why = decide_bus(args)
     except (ConfigError, UsageError) as exc:
         _say(f"otsm-bench: {exc}")
@@ -313,7 +387,9 @@ def main(argv: list[str] | None = None) -> int:
             from otsm_tools.testbed.machine import UML_GUEST
 
             guest = machine == UML_GUEST
-            run = run_processes(args, scenario, out, relax=WHY_GUEST if guest else None)
+            several = {"scenarios": scenarios} if len(scenarios) > 1 else {}
+            run = run_processes(args, scenario, out, relax=WHY_GUEST if guest else None,
+                                **several)
     except KeyboardInterrupt as exc:  # the children were stopped in order on the way out
         _say(f"\notsm-bench: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}"
              f"; partial run in {out}")
@@ -321,19 +397,22 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-    report = build_report(args, scenario, out, run, mode, machine)
+    report = (axes_report(args, scenarios, out, run, mode, machine) if args.axes > 1
+              else build_report(args, scenario, out, run, mode, machine))
     if args.json:
         print(json.dumps(report, sort_keys=False))
     else:
-        print(format_report(report))
+        print(format_axes_report(report) if args.axes > 1 else format_report(report))
     return EXIT_OK if report["ok"] else EXIT_RUN_FAILED
 
 
 # ----------------------------------------------------------------------------------- processes
 
 
-def write_configs(scenario: Any, out: Path, channel: str, interface: str) -> tuple[Path, Path]:
-    """Write the scenario's controller and plant sections as standalone YAML files for the children."""
+def write_configs(scenario: Any, out: Path, channel: str, interface: str,
+                  tag: str = "") -> tuple[Path, Path]:
+    """Write the scenario's controller and plant sections as standalone YAML files for the
+    children (``controller<tag>.yaml``, ``plant<tag>.yaml``: *tag* is the axis with several)."""
     import yaml
 
     from otsm_rt.config import to_dict
@@ -342,24 +421,29 @@ def write_configs(scenario: Any, out: Path, channel: str, interface: str) -> tup
     plant = to_dict(scenario.plant)
     for section in (ctrl, plant):
         section["bus"] = {**(section.get("bus") or {}), "interface": interface, "channel": channel}
-    cpath = out / "controller.yaml"
-    ppath = out / "plant.yaml"
+    cpath = out / f"controller{tag}.yaml"
+    ppath = out / f"plant{tag}.yaml"
     cpath.write_text(yaml.safe_dump(ctrl, sort_keys=False))
     ppath.write_text(yaml.safe_dump(plant, sort_keys=False))
     return cpath, ppath
 
 
-def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
-                  relax: str | None = None) -> dict[str, Any]:
-    """Start recorder, controller, plant; run; stop in order; return what happened.
+def axis_tag(k: int, n: int) -> str:
+    """The suffix of axis *k*'s child names and files: none for a single axis (``plant``),
+    the axis number with several (``plant2``)."""
+    return "" if n == 1 else str(k)
 
-    *relax* (a reason) raises both watchdog timeouts as ``--bus virtual`` does — used in the UML
-    guest, whose one CPU stalls for tens of ms under host load — and the report lists it.
-    """
+
+def role(child_name: str) -> str:
+    """``plant`` / ``controller`` / ``recorder`` of a child name (``plant2`` -> ``plant``)."""
+    return child_name.rstrip("0123456789")
+
+
+def _relax_args(args: argparse.Namespace, relax: str | None, configs: tuple[Any, Any]
+                ) -> tuple[tuple[Any, Any], dict[str, Any], list[str], list[str]]:
+    """(configs, relaxed, extra controller args, extra plant args) of one axis under *relax*."""
     from otsm_tools.bench.virtual import relax_timeouts
 
-    cpath, ppath = write_configs(scenario, out, args.channel, "socketcan")
-    configs = child_configs(args, cpath, ppath)
     relaxed: dict[str, Any] = {}
     extra_c: list[str] = []
     extra_p: list[str] = []
@@ -374,33 +458,67 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
         if COMMAND_TIMEOUT_KEY in relaxed:
             extra_p = ["--set", f"command_timeout_periods={pcfg.command_timeout_periods!r}",
                        "--set", f"stale_command_periods={pcfg.stale_command_periods!r}"]
+    return configs, relaxed, extra_c, extra_p
+
+
+def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
+                  relax: str | None = None, scenarios: list[Any] | None = None
+                  ) -> dict[str, Any]:
+    """Start recorder, controllers, plants; run; stop in order; return what happened.
+
+    *scenarios* holds one scenario per axis (default: ``[scenario]``). *relax* (a reason)
+    raises both watchdog timeouts as ``--bus virtual`` does — used in the UML guest, whose one
+    CPU stalls for tens of ms under host load — and the report lists it. With several axes a
+    child that dies fails its axis only (``axes[k]["errors"]``); the others run on.
+    """
+    scenarios = scenarios or [scenario]
+    n = len(scenarios)
     mcap = out / "run.mcap"
     py = sys.executable
     rt = ["--no-rt"] if args.no_rt else []
+    axes: list[dict[str, Any]] = []
+    paths: list[str] = []
+    for k, scn in enumerate(scenarios):
+        tag = axis_tag(k, n)
+        cpath, ppath = write_configs(scn, out, args.channel, "socketcan", tag)
+        paths += ["--config", str(cpath), "--config", str(ppath)]
+        a_args = axis_args(args, k) if n > 1 else args
+        configs, relaxed, extra_c, extra_p = _relax_args(a_args, relax,
+                                                         child_configs(args, cpath, ppath))
+        controller = Child(f"controller{tag}", [
+            py, "-m", "otsm_rt.cli", "--config", str(cpath), "--interface", "socketcan",
+            "--channel", args.channel, "--auto-enable", *rt, *args.controller_arg, *extra_c],
+            out)
+        plant = Child(f"plant{tag}", [
+            py, "-m", "plant_emulator", "--config", str(ppath), "--interface", "socketcan",
+            "--channel", args.channel, *rt, *args.plant_arg, *extra_p], out)
+        axes.append({"node_id": scn.controller.node_id, "controller": controller, "plant": plant,
+                     "configs": configs, "relaxed_timeouts": relaxed, "errors": []})
     # The recorder runs at SCHED_FIFO just below the loops (its default from these configs),
     # or at the normal policy with --no-rt like them.
     recorder = Child("recorder", [py, "-m", "otsm_tools.trace", "record", "--interface",
                                   "socketcan", "--channel", args.channel, "--out", str(mcap),
-                                  "--config", str(cpath), "--config", str(ppath),
-                                  "--meta", f"scenario={scenario.name}", *rt], out)
-    controller = Child("controller", [py, "-m", "otsm_rt.cli", "--config", str(cpath),
-                                      "--interface", "socketcan", "--channel", args.channel,
-                                      "--auto-enable", *rt, *args.controller_arg, *extra_c],
-                       out)
-    plant = Child("plant", [py, "-m", "plant_emulator", "--config", str(ppath), "--interface",
-                            "socketcan", "--channel", args.channel, *rt, *args.plant_arg,
-                            *extra_p], out)
-    children = [recorder, controller, plant]
+                                  *paths, "--meta", f"scenario={scenario.name}", *rt], out)
+    children = [recorder] + [a[r] for a in axes for r in ("controller", "plant")]
+    axis_of = {a[r].name: a for a in axes for r in ("controller", "plant")}
     tty = (sys.stderr.isatty() or os.environ.get("OTSM_BENCH_PROGRESS") == "1") and not args.json
     result: dict[str, Any] = {"children": children, "mcap": mcap, "errors": [],
-                              "configs": configs, "relaxed_timeouts": relaxed}
+                              "configs": axes[0]["configs"],
+                              "relaxed_timeouts": axes[0]["relaxed_timeouts"], "axes": axes}
+
+    def fail(c: Child, text: str) -> None:
+        """A single axis' or the recorder's failure goes to the run; with several axes an
+        axis child's failure goes to its axis."""
+        (axis_of[c.name]["errors"] if n > 1 and c.name in axis_of else result["errors"]).append(
+            text)
+
     died: set[str] = set()
     try:
-        # The recorder first and alone: everything the controller and the plant send is then
-        # sent while it records (the trace cross-check relies on it); the controller next, so
-        # the loop sees the plant's first frame.
+        # The recorder first and alone: everything the controllers and the plants send is then
+        # sent while it records (the trace cross-check relies on it); each controller before
+        # its plant, so its loop sees the plant's first frame.
         bad = None
-        for c in (recorder, controller, plant):
+        for c in children:
             c.start()
             bad = wait_ready([c], args.ready_timeout)
             if bad is not None:
@@ -410,25 +528,30 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
                 f"{bad.name} did not become ready (exit {bad.proc.poll() if bad.proc else None}):"
                 f"\n{bad.log_tail()}")
             return result
+        # Every loop runs: the pids, for whoever injects a fault from outside (tests, operators).
+        (out / "pids.json").write_text(json.dumps({c.name: c.proc.pid for c in children
+                                                   if c.proc is not None}))
         t0 = time.monotonic()
         while (elapsed := time.monotonic() - t0) < args.duration:
             for c in children:
                 c.poll_notify()
-                if not c.alive():
+                if c.name not in died and not c.alive():
                     died.add(c.name)
-                    result["errors"].append(f"{c.name} died during the run (exit "
-                                            f"{c.proc.poll()}):\n{c.log_tail()}")
-                    return result
+                    fail(c, f"{c.name} died during the run (exit {c.proc.poll()}):\n"
+                            f"{c.log_tail()}")
+                    if n == 1 or c is recorder:
+                        return result
             _progress(tty, f"  {elapsed:5.1f}/{args.duration:.1f} s  " + "  ".join(
                 f"{c.name}: {c.status or 'running'}" for c in children))
             time.sleep(0.1)
     finally:
         _progress(tty, "")
-        for c in (controller, plant, recorder):  # controller first: its last frame is safe
+        # controllers first (their last frame is safe), then the plants, the recorder last
+        for c in ([a["controller"] for a in axes] + [a["plant"] for a in axes] + [recorder]):
             if c.proc is not None:
                 c.terminate()
                 if c.returncode not in (0, None) and c.name not in died:
-                    result["errors"].append(f"{c.name} exited {c.returncode}:\n{c.log_tail()}")
+                    fail(c, f"{c.name} exited {c.returncode}:\n{c.log_tail()}")
     return result
 
 
@@ -436,9 +559,17 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
 
 
 def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[str, Any],
-                 mode: str, machine: str) -> dict[str, Any]:
+                 mode: str, machine: str, plot_dir: Path | None = None) -> dict[str, Any]:
+    """The report of one axis (*run*'s children: the recorder, its controller and plant);
+    *plot_dir* defaults to ``<out>/plots``."""
     from otsm_rt.reference import Reference
-    from otsm_tools.bench.report import sim_band, trace_cross_check, trace_metrics
+    from otsm_tools.bench.report import (
+        bench_load,
+        sim_band,
+        trace_cross_check,
+        trace_metrics,
+        wire_load,
+    )
     from otsm_tools.sim.engine import time_optimal
 
     mcap: Path = run["mcap"]
@@ -446,8 +577,10 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
     sp, plant = scenario.controller.setpoint, scenario.plant
     x1_0, x2_0 = Reference(sp.position, sp.velocity).error(plant.initial_position,
                                                            plant.initial_velocity, 0.0)
+    plot_dir = plot_dir or out / "plots"
     report: dict[str, Any] = {
         "scenario": scenario.name,
+        "node_id": scenario.controller.node_id,
         "bus": mode,
         "machine": machine,
         "channel": args.channel if mode != "virtual" else "virtual",
@@ -471,24 +604,27 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
     if mcap.exists():
         try:
             metrics = trace_metrics(mcap, scenario, tol=args.tol,
-                                    plot_dir=None if args.no_plot else out / "plots",
-                                    timeouts_s=strict)
+                                    plot_dir=None if args.no_plot else plot_dir,
+                                    timeouts_s=strict, bitrate=args.bitrate)
         except Exception as exc:  # a broken trace is a failed run, reported, not a traceback
             errors.append(f"reading {mcap}: {exc}")
     else:
         errors.append(f"no trace written at {mcap}")
     frames_by_id = metrics.pop("trace_frames_by_id", None)
+    raw_load = metrics.pop("trace_bus_load", None) or {}
     report.update(metrics)
     sender_stats: dict[str, dict[str, str]] = {}
+    cpu: dict[str, float | None] = {}
     for c in run.get("children", []):
         stats = last_event(c.log_path, "stats")
-        sender_stats[c.name] = stats
-        if c.name == "plant" and stats:
+        sender_stats[role(c.name)] = stats
+        cpu[c.name] = _num(stats.get("cpu_percent"))
+        if role(c.name) == "plant" and stats:
             report["period_lateness_us"] = {
                 k: _num(stats.get(f"lateness_{k}_us")) for k in ("p50", "p99", "p999", "max")}
             report["missed_periods"] = int(_num(stats.get("missed_periods")) or 0)
             report["plant_stats"] = stats
-        if c.name == "controller" and stats:
+        if role(c.name) == "controller" and stats:
             report["controller_stats"] = stats
             report["controller_faults"] = stats.get("faults")
             report.setdefault("controller_cpu_percent", _num(stats.get("cpu_percent")))
@@ -524,8 +660,10 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
         report["sim_residual_band_p99"] = sim.get("residual_band_p99")
         report["residual_band_ratio"] = (report["residual_band"] / sim["residual_band"]
                                          if sim.get("residual_band") else None)
+    report["bus_load"] = wire_load(raw_load, args.axes, args.bitrate, BUS_LOAD_WARN_PERCENT)
+    report["bench_load"] = bench_load(cpu, [report["missed_periods"]])
     report["mcap"] = str(mcap)
-    report["plots"] = str(out / "plots") if "plot_files" in report else None
+    report["plots"] = str(plot_dir) if "plot_files" in report else None
     report["logs"] = {c.name: str(c.log_path) for c in run.get("children", [])}
     report["errors"] = errors
     # Settled: the axis entered the band and stayed in it to the end (a run that leaves it,
@@ -533,6 +671,58 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
     report["settled"] = (report.get("settling_time_s") is not None
                          and report.get("left_band_at") is None)
     report["ok"] = not errors and report["settled"]
+    report["axes"] = [axis_summary(report)]
+    return report
+
+
+#: The figures of one axis the multi-axis table and every ``axes`` entry carry.
+AXIS_FIGURES = ("node_id", "ok", "settled", "settling_time_s", "left_band_at", "residual_band",
+                "residual_band_p99", "final_abs_x1", "regime", "reaction_latency_us",
+                "period_lateness_us", "missed_periods", "controller_faults", "trace_complete",
+                "errors")
+
+
+def axis_summary(report: dict[str, Any]) -> dict[str, Any]:
+    """The per-axis verdict of an axis report (the keys of AXIS_FIGURES)."""
+    return {k: report.get(k) for k in AXIS_FIGURES}
+
+
+def axes_report(args: argparse.Namespace, scenarios: list[Any], out: Path, run: dict[str, Any],
+                mode: str, machine: str) -> dict[str, Any]:
+    """The report of a multi-axis run: every axis judged on its own (:func:`build_report` over
+    its controller, plant and the shared trace), the bus load once, ok when every axis is."""
+    from otsm_tools.bench.report import bench_load
+
+    recorder = [c for c in run.get("children", []) if role(c.name) == "recorder"]
+    axes = []
+    for k, (scn, axis) in enumerate(zip(scenarios, run.get("axes") or [], strict=False)):
+        one = {"children": [*recorder, axis["controller"], axis["plant"]], "mcap": run["mcap"],
+               "errors": [*run["errors"], *axis["errors"]], "configs": axis["configs"],
+               "relaxed_timeouts": axis["relaxed_timeouts"]}
+        rep = build_report(axis_args(args, k), scn, out, one, mode, machine,
+                           plot_dir=out / "plots" / f"axis{k}")
+        rep.pop("axes")
+        axes.append(rep)
+    if not axes:  # nothing started: the run's errors say why
+        axes = [build_report(args, scenarios[0], out, run, mode, machine)]
+    first = axes[0]
+    cpu: dict[str, float | None] = {}
+    for a in axes:
+        cpu.update(a["bench_load"]["cpu_percent_by_process"])
+    report: dict[str, Any] = {
+        "scenario": first["scenario"], "bus": mode, "machine": machine,
+        "channel": first["channel"], "duration_s": args.duration, "axes_count": len(scenarios),
+        "axes": axes,
+        "bus_load": first["bus_load"],
+        "bench_load": bench_load(cpu, [a.get("missed_periods") for a in axes]),
+        "mcap": str(run["mcap"]),
+        "errors": list(run["errors"]),
+    }
+    for a in axes:
+        a.pop("bus_load")
+        a.pop("bench_load")
+    report["settled"] = all(a["settled"] for a in axes)
+    report["ok"] = not report["errors"] and all(a["ok"] for a in axes)
     return report
 
 
@@ -604,10 +794,17 @@ def format_report(r: dict[str, Any]) -> str:
     for key, v in (r.get("relaxed_timeouts") or {}).items():
         lines.append(f"  relaxed timeout   {key} {v['configured']:g} -> {v['used']:g} periods "
                      f"({v['why']})")
+    lines += _load_lines(r)
     for e in r.get("errors", []):
         lines.append(f"  ERROR: {e}")
     if r.get("controller_faults") not in (None, "none", "0", ""):
         lines.append(f"  controller faults {r['controller_faults']}")
+    lines.append("  result            " + verdict_text(r))
+    return "\n".join(lines)
+
+
+def verdict_text(r: dict[str, Any]) -> str:
+    """ok, or why an axis report failed."""
     if r["ok"]:
         verdict = "ok"
     elif r.get("errors"):
@@ -616,7 +813,63 @@ def format_report(r: dict[str, Any]) -> str:
         verdict = f"FAILED: left the band at {r['left_band_at']:.3f} s (not settled)"
     else:
         verdict = "FAILED: did not settle"
-    lines.append("  result            " + verdict)
+    return verdict
+
+
+def _load_lines(r: dict[str, Any]) -> list[str]:
+    """The bus load against the wire and what limits the bench on this machine."""
+    lines = []
+    b = r.get("bus_load")
+    if b:
+        lines.append(f"  bus load          {b['percent']:.1f} % of {b['bitrate'] / 1e6:g} Mbit/s "
+                     f"(peak {b['peak_percent'] or 0:.1f} %), {b['frames_per_s']:.0f} frames/s, "
+                     f"{b['mean_bits_per_frame']:.1f} bits/frame stuffed")
+        if b.get("max_axes"):
+            lines.append(f"  wire capacity     {b['per_axis_percent']:.1f} % per axis: at most "
+                         f"{b['max_axes']} such axes, {b['max_axes_below_warning']} below "
+                         f"{b['warn_percent']:g} %")
+        if b.get("warning"):
+            lines.append(f"  WARNING: {b['warning']}")
+    c = r.get("bench_load")
+    if c:
+        lines.append(f"  bench CPU         {c['cpu_percent_total']:.0f} % over {c['processes']} "
+                     f"processes on {c['cpus']} CPU(s) ({c['cpu_share_percent']:.0f} % of the "
+                     f"machine), {c['missed_periods_total']} missed periods")
+    return lines
+
+
+def _cell(v: Any, fmt: str) -> str:
+    return format(v, fmt) if isinstance(v, int | float) else "n/a"
+
+
+def format_axes_report(r: dict[str, Any]) -> str:
+    """The multi-axis table: one row per axis, then the bus load and the overall verdict."""
+    lines = [f"otsm-bench  scenario={r['scenario']}  bus={r['bus']} ({r['machine']})  "
+             f"channel={r['channel']}  duration={r['duration_s']} s  axes={r['axes_count']}",
+             "  node  settled  settle s  band max  regime          latency p50/p99 us  "
+             "missed  faults       result"]
+    for a in r["axes"]:
+        lat = a.get("reaction_latency_us") or {}
+        st = a.get("settling_time_s") if a.get("left_band_at") is None else None
+        lines.append(
+            f"  {a['node_id']:>4}  {'yes' if a['settled'] else 'NO':<7}  {_cell(st, '8.3f'):>8}"
+            f"  {_cell(a.get('residual_band'), '8.2g'):>8}  {str(a.get('regime')):<14}"
+            f"  {_cell(lat.get('p50'), '.0f'):>8}/{_cell(lat.get('p99'), '.0f'):<9}"
+            f"  {str(a.get('missed_periods')):>6}  {str(a.get('controller_faults')):<11}"
+            f"  {verdict_text(a)}")
+    lines += _load_lines(r)
+    lines.append(f"  trace             {r['mcap']}")
+    for a in r["axes"]:
+        for e in a.get("errors", []):
+            if e not in r["errors"]:
+                lines.append(f"  ERROR (node {a['node_id']}): {e}")
+    for e in r["errors"]:
+        lines.append(f"  ERROR: {e}")
+    lines.append("  result            " + ("ok: every axis settled" if r["ok"] else
+                                           "FAILED: " + ", ".join(
+                                               f"node {a['node_id']}" for a in r["axes"]
+                                               if not a["ok"]) if any(not a["ok"] for a in
+                                                                      r["axes"]) else "FAILED"))
     return "\n".join(lines)
 
 

@@ -174,7 +174,8 @@ def bus_gaps(run: dict[str, Any], timeouts_s: dict[str, float]) -> dict[str, Any
 
 
 def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
-                  timeouts_s: dict[str, float] | None = None) -> dict[str, Any]:
+                  timeouts_s: dict[str, float] | None = None,
+                  bitrate: float | None = None) -> dict[str, Any]:
     """Everything the bench reports that comes from the trace; writes plots when asked.
 
     *timeouts_s* (``{"encoder": s, "command": s}``) adds ``bus_gaps`` (see :func:`bus_gaps`).
@@ -182,7 +183,8 @@ def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
     from otsm_tools.trace import plot as trace_plot
     from otsm_tools.trace import report as trace_report
 
-    rep = trace_report.report_dict(mcap, keep_series=plot_dir is not None, progress=False)
+    kw = {} if bitrate is None else {"bitrate": bitrate}
+    rep = trace_report.report_dict(mcap, keep_series=plot_dir is not None, progress=False, **kw)
     run = trace_plot.load_run(mcap, scenario.controller.node_id, progress=False,
                               config=scenario.controller)
     out = closed_loop_metrics(run, scenario, tol)
@@ -199,6 +201,7 @@ def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
     out["rejected_frames"] = rep.get("rejected_frames", {})
     out["trace_missed_periods"] = rep.get("missed_periods")
     out["trace_truncated"] = bool(run.get("truncated"))
+    out["trace_bus_load"] = rep.get("bus_load") or {}
     if plot_dir is not None:
         plot_dir.mkdir(parents=True, exist_ok=True)
         paths = trace_plot.paper_plots(mcap, plot_dir, node=scenario.controller.node_id,
@@ -283,3 +286,62 @@ def trace_cross_check(recorded_by_id: dict[str, int], stats: dict[str, dict[str,
     return {"trace_complete": complete, "trace_missing_frames": missing_total,
             "trace_check": {"window": TRACE_WINDOW, "by_id": by_id, "reasons": reasons,
                             "notes": notes}}
+
+
+# ------------------------------------------------------------------------------ bus load
+
+
+def wire_load(raw: dict[str, Any], n_axes: int, bitrate: float, warn_percent: float
+              ) -> dict[str, Any]:
+    """The bus load of a run against a real classic-CAN wire at *bitrate*, from
+    :func:`otsm_tools.trace.busload.bus_load` over the trace (every frame's stuffed length
+    from its real contents), and what it means for scaling: the share one axis takes and the
+    largest number of such axes the wire carries in full (``max_axes``) and below
+    *warn_percent* (``max_axes_below_warning``). ``warning`` is set past *warn_percent*.
+
+    Why per axis: the recorder only listens, so every bit on the bus belongs to an axis; the
+    mean per axis scales to N axes of the same configuration.
+    """
+    duration = float(raw.get("duration_s") or 0.0)
+    frames = int(raw.get("frames") or 0)
+    bps = float(raw.get("bits_per_s") or 0.0)
+    percent = bps / bitrate * 100.0
+    per_axis = percent / n_axes if n_axes else 0.0
+    out: dict[str, Any] = {
+        "bitrate": bitrate,
+        "frames": frames,
+        "frames_per_s": round(frames / duration, 3) if duration > 0 else 0.0,
+        "bits_per_s": round(bps, 3),
+        "mean_bits_per_frame": round(float(raw.get("mean_bits_per_frame") or 0.0), 3),
+        "percent": round(percent, 4),
+        "peak_percent": raw.get("peak_percent"),
+        "per_axis_percent": round(per_axis, 4),
+        "max_axes": math.floor(100.0 / per_axis) if per_axis > 0 else None,
+        "max_axes_below_warning": math.floor(warn_percent / per_axis) if per_axis > 0 else None,
+        "warn_percent": warn_percent,
+        "warning": None,
+    }
+    peak = raw.get("peak_percent")
+    worst = max(percent, peak if isinstance(peak, int | float) else 0.0)
+    if worst > warn_percent:
+        out["warning"] = (f"bus load {worst:.1f} % of {bitrate / 1e6:g} Mbit/s is past "
+                          f"{warn_percent:g} %: low-priority frames wait for the wire")
+    return out
+
+
+def bench_load(cpu_percent: dict[str, float | None], missed: list[int | None]) -> dict[str, Any]:
+    """What limits the bench itself on this machine, apart from the wire: the CPU its
+    processes used (each one's ``cpu_percent`` from its stats line, summed, and as a share of
+    the machine's CPUs) and the periods the plants missed (the emulators could not keep up)."""
+    import os
+
+    known = [v for v in cpu_percent.values() if isinstance(v, int | float)]
+    cpus = os.cpu_count() or 1
+    total = float(sum(known))
+    return {"cpus": cpus, "processes": len(cpu_percent),
+            "cpu_percent_by_process": cpu_percent,
+            "cpu_percent_total": round(total, 2),
+            "cpu_share_percent": round(total / cpus, 2),
+            "missed_periods_total": sum(m for m in missed if isinstance(m, int)),
+            "note": "the emulators and controllers each wake every period; past ~100 % of a "
+                    "CPU (or missed periods) the machine, not the wire, limits the axes"}

@@ -3,6 +3,8 @@
 Why a tool rather than "copy systemd/*": the units name the virtualenv in ``ExecStart=``
 (``/opt/otsm/venv`` by default) and the config they read must exist before the first start; this
 does both, never overwrites an existing config, and ``--dry-run`` shows every step first.
+``--axes N`` sets up N axes on one bus: ``axis0.yaml`` .. ``axis<N-1>.yaml`` with node ids
+0..N-1, one ``otsm-controller@axisK`` instance each (the template unit serves them all).
 ``--root DIR`` installs into a staging tree (an image build, or tests).
 """
 
@@ -147,12 +149,21 @@ def plan(args: argparse.Namespace) -> tuple[list[Action], list[str]]:
         actions.append(Action(src, dst, text.encode(), "config"))
 
     cfg_dir = Path(args.config_source) if args.config_source else _default_config_dir()
-    configs = [("controller.yaml", f"{args.axis}.yaml")]
+    src = cfg_dir / "controller.yaml"
+    if args.axes is None:
+        actions.append(Action(src, etc_otsm / f"{args.axis}.yaml", _read(src), "config"))
+    else:
+        text = _read(src).decode()
+        for k, name in enumerate(instances(args)):
+            actions.append(Action(src, etc_otsm / f"{name}.yaml",
+                                  with_node_id(text, k, src).encode(), "config"))
     if args.bench:
-        configs.append(("plant.yaml", "plant.yaml"))
-    for src_name, dst_name in configs:
-        src = cfg_dir / src_name
-        actions.append(Action(src, etc_otsm / dst_name, _read(src), "config"))
+        src = cfg_dir / "plant.yaml"
+        actions.append(Action(src, etc_otsm / "plant.yaml", _read(src), "config"))
+        if args.axes is not None and args.axes > 1:
+            warnings.append("--bench: otsm-plant-emulator.service emulates one axis (node id "
+                            "0, /etc/otsm/plant.yaml); use `otsm-bench --axes N` to emulate "
+                            "all of them")
 
     for a in actions:
         target = _under(root, a.dst)
@@ -178,6 +189,23 @@ def plan(args: argparse.Namespace) -> tuple[list[Action], list[str]]:
     return actions, warnings
 
 
+def instances(args: argparse.Namespace) -> list[str]:
+    """The controller instance names: ``--axis``, or ``axis0`` .. ``axis<N-1>`` with --axes."""
+    return [args.axis] if args.axes is None else [f"axis{k}" for k in range(args.axes)]
+
+
+#: The node id line of the shipped controller.yaml (under ``axis:``).
+NODE_ID_LINE = re.compile(r"(?m)^(\s+node_id:[ \t]*)\d+")
+
+
+def with_node_id(text: str, node_id: int, src: Path) -> str:
+    """*text* (a controller.yaml) with its ``axis.node_id`` set to *node_id*, comments kept."""
+    text, n = NODE_ID_LINE.subn(lambda m: f"{m.group(1)}{node_id}", text)
+    if n != 1:
+        raise InstallError(f"{src}: expected exactly one indented node_id: line, found {n}")
+    return text
+
+
 def _write(path: Path, content: bytes) -> None:
     """Atomic replace with mode 0644 (units and configs must be world-readable: DynamicUser)."""
     path.parent.mkdir(parents=True, exist_ok=True, mode=0o755)
@@ -196,7 +224,7 @@ def _write(path: Path, content: bytes) -> None:
 
 
 def next_steps(args: argparse.Namespace) -> list[str]:
-    inst = f"otsm-controller@{args.axis}"
+    inst = " ".join(f"otsm-controller@{name}" for name in instances(args))
     steps = []
     if args.bench:
         steps.append("systemctl restart systemd-modules-load   # or: modprobe -a can can_raw vcan")
@@ -209,7 +237,7 @@ def next_steps(args: argparse.Namespace) -> list[str]:
     if args.bench:
         steps += ["systemctl enable --now otsm-plant-emulator"]
     steps += [f"systemctl enable --now {inst}",
-              f"journalctl -u {inst} -f"]
+              "journalctl " + " ".join(f"-u {i}" for i in inst.split()) + " -f"]
     return steps
 
 
@@ -236,6 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "ExecStart= (default: %(default)s)")
     p.add_argument("--axis", default="axis0",
                    help="instance/config name: <config-target>/<axis>.yaml (default: %(default)s)")
+    p.add_argument("--axes", type=int, default=None, metavar="N",
+                   help="set up N axes on one bus: <config-target>/axis0.yaml .. "
+                        "axis<N-1>.yaml with node ids 0..N-1 (instead of --axis)")
     p.add_argument("--config-target", default="/etc/otsm",
                    help="directory for the YAML configs (default: %(default)s)")
     p.add_argument("--config-source", default=None,
@@ -253,6 +284,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.bitrate is not None and not args.can:
         print(f"{PROG}: error: --bitrate needs --can", file=sys.stderr)
+        return 2
+    from otsm_rt.codec import NODE_MAX
+
+    if args.axes is not None and not 1 <= args.axes <= NODE_MAX + 1:
+        print(f"{PROG}: error: --axes: 1 .. {NODE_MAX + 1} axes (one node id each), got "
+              f"{args.axes}", file=sys.stderr)
+        return 2
+    if args.axes is not None and args.axis != "axis0":
+        print(f"{PROG}: error: --axes names the instances axis0..axisN-1: drop --axis",
+              file=sys.stderr)
         return 2
     root = Path(args.root)
     try:
