@@ -86,7 +86,7 @@ class ControllerDaemon(Daemon):
                    superseded=st["superseded"], stale=st["stale"],
                    stale_by_drive=st["stale_by_drive"], overruns=st["overruns"],
                    overrun_max_ms=st["overrun_max_ms"], feedback_link=st["feedback_link"],
-                   host_link=st["host_link"],
+                   host_link=st["host_link"], foreign_frames=st["foreign_frames"],
                    bus_errors=",".join(f"{k}:{v}" for k, v in st["bus_errors"].items())
                    or "none",
                    latency_p50_us=_r(lat["p50"]), latency_p99_us=_r(lat["p99"]),

@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from otsm_rt.log import parse_fields as parse_logfmt
-from otsm_tools.bench.procs import Child, wait_ready
+from otsm_tools.bench.procs import Child, terminate_all, wait_ready
 
 EXIT_OK = 0
 EXIT_RUN_FAILED = 1
@@ -515,12 +515,13 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
     died: set[str] = set()
     try:
         # The recorder first and alone: everything the controllers and the plants send is then
-        # sent while it records (the trace cross-check relies on it); each controller before
-        # its plant, so its loop sees the plant's first frame.
+        # sent while it records (the trace cross-check relies on it); the controllers next
+        # (together), so each loop sees its plant's first frame; the plants last.
         bad = None
-        for c in children:
-            c.start()
-            bad = wait_ready([c], args.ready_timeout)
+        for group in ([recorder], [a["controller"] for a in axes], [a["plant"] for a in axes]):
+            for c in group:
+                c.start()
+            bad = wait_ready(group, args.ready_timeout)
             if bad is not None:
                 break
         if bad is not None:
@@ -546,10 +547,12 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
             time.sleep(0.1)
     finally:
         _progress(tty, "")
-        # controllers first (their last frame is safe), then the plants, the recorder last
-        for c in ([a["controller"] for a in axes] + [a["plant"] for a in axes] + [recorder]):
-            if c.proc is not None:
-                c.terminate()
+        # the controllers first (their last frame is safe), then the plants, the recorder last;
+        # the axes together (terminate_all says why)
+        for group in ([a["controller"] for a in axes], [a["plant"] for a in axes], [recorder]):
+            started = [c for c in group if c.proc is not None]
+            terminate_all(started)
+            for c in started:
                 if c.returncode not in (0, None) and c.name not in died:
                     fail(c, f"{c.name} exited {c.returncode}:\n{c.log_tail()}")
     return result
@@ -627,6 +630,9 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
         if role(c.name) == "controller" and stats:
             report["controller_stats"] = stats
             report["controller_faults"] = stats.get("faults")
+            # other nodes' frames that reached this controller: 0 with kernel filters
+            foreign = _num(stats.get("foreign_frames"))
+            report["foreign_frames"] = None if foreign is None else int(foreign)
             report.setdefault("controller_cpu_percent", _num(stats.get("cpu_percent")))
     report.setdefault("missed_periods", None)
     report.setdefault("period_lateness_us", None)
@@ -678,7 +684,8 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
 #: The figures of one axis the multi-axis table and every ``axes`` entry carry.
 AXIS_FIGURES = ("node_id", "ok", "settled", "settling_time_s", "left_band_at", "residual_band",
                 "residual_band_p99", "final_abs_x1", "regime", "reaction_latency_us",
-                "period_lateness_us", "missed_periods", "controller_faults", "trace_complete",
+                "period_lateness_us", "missed_periods", "controller_faults", "foreign_frames",
+                "trace_complete",
                 "errors")
 
 

@@ -81,12 +81,14 @@ class Child:
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
-    def terminate(self, timeout: float = 10.0) -> int:
-        """SIGTERM, wait, SIGKILL as last resort. Returns the exit code."""
+    def terminate(self, timeout: float = 10.0, signalled: bool = False) -> int:
+        """SIGTERM (unless *signalled*: sent already), wait, SIGKILL as last resort. Returns
+        the exit code."""
         if self.proc is None:
             return -1
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
+            if not signalled:
+                self.proc.send_signal(signal.SIGTERM)
             try:
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:
@@ -115,6 +117,20 @@ class Child:
         except OSError:
             return ""
         return "\n".join(text[-lines:])
+
+
+def terminate_all(children: list[Child], timeout: float = 10.0) -> None:
+    """SIGTERM every child at once, then wait for each (SIGKILL as last resort).
+
+    Why together: several axes stop at the same moment, so no axis runs on while another's
+    process exits -- an exiting SCHED_FIFO process holds a one-CPU machine for a while, and a
+    loop still running then holds its last command.
+    """
+    for c in children:
+        if c.proc is not None and c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGTERM)
+    for c in children:
+        c.terminate(timeout, signalled=True)
 
 
 def _notify_socket(path: Path, name: str) -> tuple[socket.socket, str]:

@@ -191,7 +191,9 @@ def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
     if timeouts_s:
         out["bus_gaps"] = bus_gaps(run, timeouts_s)
     # this axis's own figures: another node's stray frames must not set them
-    axis = (rep.get("axes") or {}).get(str(run["node"])) or rep
+    # (none at all when it sent nothing: on a shared bus the others' are not its own)
+    by_node = rep.get("axes") or {}
+    axis = (by_node.get(str(run["node"])) or {}) if by_node else rep
     lat = axis.get("reaction_latency_us") or {}
     out["reaction_latency_us"] = {k: lat.get(k) for k in ("p50", "p99", "p999", "max", "count")}
     per = axis.get("encoder_period_us") or {}
