@@ -2,7 +2,8 @@
 
 The guest has one CPU; seven loops at 1 kHz (three plants, three controllers, the recorder)
 overrun it, so these runs use 200 Hz on every axis (``--set`` with no axis prefix applies to
-all). They judge settling with the guest's band (GUEST_TOL) and assert no timing.
+all) and watchdogs of 100 periods. They judge settling with the guest's band (GUEST_TOL) and
+assert no timing.
 """
 
 from __future__ import annotations
@@ -17,13 +18,21 @@ from pathlib import Path
 import pytest
 from support.guest import GUEST_TOL
 
+from otsm_tools.bench.cli import format_axes_report
+
 pytestmark = pytest.mark.vcan
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_TIMEOUT_S = 300  # a hung bench fails the test instead of hanging CI (not a timing check)
 RATE = ("--set", "controller.period_us=5000", "--set", "plant.period_us=5000")
+# Watchdogs of 100 periods (0.5 s): a guest stall under host load must not trip them (as the
+# other bench vcan tests); killing an emulator still trips its controller's.
+CALM = ("--set", "controller.watchdog.feedback_timeout_periods=100",
+        "--set", "controller.watchdog.max_feedback_age_periods=100",
+        "--set", "plant.command_timeout_periods=100",
+        "--set", "plant.stale_command_periods=16")
 AXES = ("--bus", "socketcan", "--scenario", "none", "--axes", "3", "--json", "--no-plot",
-        *RATE, *GUEST_TOL)
+        *RATE, *CALM, *GUEST_TOL)
 
 
 def bench(*argv: str, **kw) -> subprocess.Popen[str]:
@@ -39,12 +48,12 @@ def report_of(out: str) -> dict:
 def test_three_axes_all_settle_each_on_its_own_frames(tmp_path: Path) -> None:
     proc = bench(*AXES, "--duration", "3", "--out", str(tmp_path))
     out, err = proc.communicate(timeout=RUN_TIMEOUT_S)
-    assert proc.returncode == 0, out + err
     r = report_of(out)
+    assert proc.returncode == 0, format_axes_report(r) + err[-3000:]
     assert r["ok"] and r["settled"] and r["errors"] == []
     assert [a["node_id"] for a in r["axes"]] == [0, 1, 2]
     for a in r["axes"]:
-        assert a["ok"] and a["settled"] and isinstance(a["settling_time_s"], float), a
+        assert a["ok"] and a["settled"] and isinstance(a["settling_time_s"], float), a["errors"]
         assert a["controller_faults"] == "none" and a["trace_complete"]
         assert a["reaction_latency_us"]["count"] > 0
         # kernel filters: not one of the other two axes' frames reached this controller
@@ -72,12 +81,13 @@ def test_killing_one_axis_emulator_faults_that_axis_only(tmp_path: Path) -> None
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 1, out + err
     r = report_of(out)
-    assert not r["ok"] and r["errors"] == []  # the run went on: no run-wide error
+    table = format_axes_report(r)
+    assert proc.returncode == 1, table
+    assert not r["ok"] and r["errors"] == [], table  # the run went on: no run-wide error
     a0, a1, a2 = r["axes"]
-    assert not a1["ok"] and "FEEDBACK_TIMEOUT" in a1["controller_faults"]
-    assert any("plant1 died during the run" in e for e in a1["errors"])
+    assert not a1["ok"] and "FEEDBACK_TIMEOUT" in a1["controller_faults"], table
+    assert any("plant1 died during the run" in e for e in a1["errors"]), table
     for a in (a0, a2):
-        assert a["ok"] and a["settled"] and a["controller_faults"] == "none", a
-        assert a["errors"] == []
+        assert a["ok"] and a["settled"] and a["controller_faults"] == "none", table
+        assert a["errors"] == [], table

@@ -547,6 +547,8 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
             time.sleep(0.1)
     finally:
         _progress(tty, "")
+        if n > 1:  # the closed loops end here (trace_metrics: until_ns)
+            result["stop_ns"] = time.time_ns()
         # the controllers first (their last frame is safe), then the plants, the recorder last;
         # the axes together (terminate_all says why)
         for group in ([a["controller"] for a in axes], [a["plant"] for a in axes], [recorder]):
@@ -608,7 +610,8 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
         try:
             metrics = trace_metrics(mcap, scenario, tol=args.tol,
                                     plot_dir=None if args.no_plot else plot_dir,
-                                    timeouts_s=strict, bitrate=args.bitrate)
+                                    timeouts_s=strict, bitrate=args.bitrate,
+                                    until_ns=run.get("stop_ns"))
         except Exception as exc:  # a broken trace is a failed run, reported, not a traceback
             errors.append(f"reading {mcap}: {exc}")
     else:
@@ -705,7 +708,7 @@ def axes_report(args: argparse.Namespace, scenarios: list[Any], out: Path, run: 
     for k, (scn, axis) in enumerate(zip(scenarios, run.get("axes") or [], strict=False)):
         one = {"children": [*recorder, axis["controller"], axis["plant"]], "mcap": run["mcap"],
                "errors": [*run["errors"], *axis["errors"]], "configs": axis["configs"],
-               "relaxed_timeouts": axis["relaxed_timeouts"]}
+               "relaxed_timeouts": axis["relaxed_timeouts"], "stop_ns": run.get("stop_ns")}
         rep = build_report(axis_args(args, k), scn, out, one, mode, machine,
                            plot_dir=out / "plots" / f"axis{k}")
         rep.pop("axes")
@@ -736,7 +739,7 @@ def axes_report(args: argparse.Namespace, scenarios: list[Any], out: Path, run: 
 def run_log(run: dict[str, Any], name: str) -> str:
     """The log file of child *name* of this run, for error messages."""
     for c in run.get("children", []):
-        if c.name == name:
+        if role(c.name) == name:
             return str(c.log_path)
     return f"the {name} log"
 

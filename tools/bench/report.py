@@ -175,10 +175,13 @@ def bus_gaps(run: dict[str, Any], timeouts_s: dict[str, float]) -> dict[str, Any
 
 def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
                   timeouts_s: dict[str, float] | None = None,
-                  bitrate: float | None = None) -> dict[str, Any]:
+                  bitrate: float | None = None, until_ns: int | None = None) -> dict[str, Any]:
     """Everything the bench reports that comes from the trace; writes plots when asked.
 
     *timeouts_s* (``{"encoder": s, "command": s}``) adds ``bus_gaps`` (see :func:`bus_gaps`).
+    *until_ns* (receive-clock ns: when the bench began to stop the axes) ends the closed loop
+    there: while several controllers exit on one CPU an axis still running can be held for a
+    while, which says nothing about its control loop.
     """
     from otsm_tools.trace import plot as trace_plot
     from otsm_tools.trace import report as trace_report
@@ -187,6 +190,10 @@ def trace_metrics(mcap: Path, scenario: Any, tol: float, plot_dir: Path | None,
     rep = trace_report.report_dict(mcap, keep_series=plot_dir is not None, progress=False, **kw)
     run = trace_plot.load_run(mcap, scenario.controller.node_id, progress=False,
                               config=scenario.controller)
+    if until_ns is not None:
+        keep = np.asarray(run["cmd_t"]) <= until_ns
+        run = {**run, "cmd_t": np.asarray(run["cmd_t"])[keep],
+               "force": np.asarray(run["force"])[keep]}
     out = closed_loop_metrics(run, scenario, tol)
     if timeouts_s:
         out["bus_gaps"] = bus_gaps(run, timeouts_s)
