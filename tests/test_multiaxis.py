@@ -75,6 +75,8 @@ def test_wire_load_arithmetic() -> None:
     raw = {"duration_s": 1.0, "frames": 1000, "bits_per_s": 53_000.0,
            "mean_bits_per_frame": 53.0, "peak_percent": 5.3}
     w = wire_load(raw, 2, 1e6, 70.0)
+    # a busier 100 ms window sets the per-axis share (the mean includes start and stop)
+    assert wire_load({**raw, "peak_percent": 8.0}, 2, 1e6, 70.0)["max_axes"] == 25
     assert w["frames_per_s"] == 1000.0
     assert w["percent"] == pytest.approx(5.3)
     assert w["per_axis_percent"] == pytest.approx(2.65)
@@ -82,6 +84,7 @@ def test_wire_load_arithmetic() -> None:
     assert w["max_axes_below_warning"] == 26  # floor(70 / 2.65)
     assert w["warning"] is None
     # the same frames on a 62.5 kbit/s wire: 84.8 % -> warned, and one axis more would not fit
+    # (the per-axis share comes from the busier of the mean and the 100 ms peak: the mean here)
     slow = wire_load(raw, 2, 62_500.0, 70.0)
     assert slow["percent"] == pytest.approx(84.8)
     assert slow["max_axes"] == 2 and slow["max_axes_below_warning"] == 1
@@ -110,4 +113,4 @@ def test_axes_table_has_a_row_per_axis_and_names_the_failed_one() -> None:
     assert "ERROR (node 1): plant1 died during the run" in text
     assert text.splitlines()[-1].strip() == "result            FAILED: node 1".strip()
     assert "WARNING: bus load 72.0 %" in text
-    assert "at most 4 such axes, 3 below 70 %" in text  # 23.33 % per axis
+    assert "at most 4 such axes, 2 below 70 %" in text  # the 72 % peak: 24 % per axis

@@ -1,7 +1,7 @@
 """Several axes on one SocketCAN bus (in the UML guest in CI): ``otsm-bench --axes 3``.
 
 The guest has one CPU; seven loops at 1 kHz (three plants, three controllers, the recorder)
-overrun it, so these runs use 200 Hz on every axis (``--set`` with no axis prefix applies to
+overrun it, so these runs use 100 Hz on every axis (``--set`` with no axis prefix applies to
 all) and watchdogs of 100 periods. They judge settling with the guest's band (GUEST_TOL) and
 assert no timing.
 """
@@ -24,8 +24,8 @@ pytestmark = pytest.mark.vcan
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_TIMEOUT_S = 300  # a hung bench fails the test instead of hanging CI (not a timing check)
-RATE = ("--set", "controller.period_us=5000", "--set", "plant.period_us=5000")
-# Watchdogs of 100 periods (0.5 s): a guest stall under host load must not trip them (as the
+RATE = ("--set", "controller.period_us=10000", "--set", "plant.period_us=10000")
+# Watchdogs of 100 periods (1 s): a guest stall under host load must not trip them (as the
 # other bench vcan tests); killing an emulator still trips its controller's.
 CALM = ("--set", "controller.watchdog.feedback_timeout_periods=100",
         "--set", "controller.watchdog.max_feedback_age_periods=100",

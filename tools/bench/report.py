@@ -309,13 +309,17 @@ def wire_load(raw: dict[str, Any], n_axes: int, bitrate: float, warn_percent: fl
     *warn_percent* (``max_axes_below_warning``). ``warning`` is set past *warn_percent*.
 
     Why per axis: the recorder only listens, so every bit on the bus belongs to an axis; the
-    mean per axis scales to N axes of the same configuration.
+    share per axis scales to N axes of the same configuration. It is taken from the busiest
+    100 ms window (``peak_percent``), not the mean: the mean runs over the whole trace, start
+    and stop included, and would understate the steady load.
     """
     duration = float(raw.get("duration_s") or 0.0)
     frames = int(raw.get("frames") or 0)
     bps = float(raw.get("bits_per_s") or 0.0)
     percent = bps / bitrate * 100.0
-    per_axis = percent / n_axes if n_axes else 0.0
+    peak = raw.get("peak_percent")
+    worst = max(percent, peak if isinstance(peak, int | float) else 0.0)
+    per_axis = worst / n_axes if n_axes else 0.0
     out: dict[str, Any] = {
         "bitrate": bitrate,
         "frames": frames,
@@ -330,8 +334,6 @@ def wire_load(raw: dict[str, Any], n_axes: int, bitrate: float, warn_percent: fl
         "warn_percent": warn_percent,
         "warning": None,
     }
-    peak = raw.get("peak_percent")
-    worst = max(percent, peak if isinstance(peak, int | float) else 0.0)
     if worst > warn_percent:
         out["warning"] = (f"bus load {worst:.1f} % of {bitrate / 1e6:g} Mbit/s is past "
                           f"{warn_percent:g} %: low-priority frames wait for the wire")
