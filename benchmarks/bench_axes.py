@@ -71,7 +71,7 @@ def print_run(r: dict[str, Any]) -> None:
               f"{b['per_axis_percent']:.2f} % per axis -> wire limit {b['max_axes']} axes "
               f"({b['max_axes_below_warning']} below {b['warn_percent']:g} %)"
               + (f"  WARNING: {b['warning']}" if b.get("warning") else ""))
-    if c:
+    if c and c.get("cpu_percent_total") is not None:
         print(f"  bench CPU {c['cpu_percent_total']:.0f} % over {c['processes']} processes "
               f"({c['cpu_share_percent']:.0f} % of the machine), "
               f"{c['missed_periods_total']} missed periods")

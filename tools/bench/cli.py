@@ -841,7 +841,7 @@ def _load_lines(r: dict[str, Any]) -> list[str]:
         if b.get("warning"):
             lines.append(f"  WARNING: {b['warning']}")
     c = r.get("bench_load")
-    if c:
+    if c and c.get("cpu_percent_total") is not None:
         lines.append(f"  bench CPU         {c['cpu_percent_total']:.0f} % over {c['processes']} "
                      f"processes on {c['cpus']} CPU(s) ({c['cpu_share_percent']:.0f} % of the "
                      f"machine), {c['missed_periods_total']} missed periods")

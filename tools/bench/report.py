@@ -351,8 +351,9 @@ def bench_load(cpu_percent: dict[str, float | None], missed: list[int | None]) -
     total = float(sum(known))
     return {"cpus": cpus, "processes": len(cpu_percent),
             "cpu_percent_by_process": cpu_percent,
-            "cpu_percent_total": round(total, 2),
-            "cpu_share_percent": round(total / cpus, 2),
+            # None: no process said (``--bus virtual`` runs them as threads of the bench)
+            "cpu_percent_total": round(total, 2) if known else None,
+            "cpu_share_percent": round(total / cpus, 2) if known else None,
             "missed_periods_total": sum(m for m in missed if isinstance(m, int)),
             "note": "the emulators and controllers each wake every period; past ~100 % of a "
                     "CPU (or missed periods) the machine, not the wire, limits the axes"}
