@@ -26,15 +26,22 @@ ForceCommand answering it, both from an independent capture socket (SO_TIMESTAMP
 SO_RXQ_OVFL counting what the kernel dropped: ``otsm-trace record``'s socket reader), paired by
 the ``answers`` field in arrival order.
 
-Priorities (``--responder-priority``, ``--capture-priority``): each responder runs at SCHED_FIFO
-81, above the plant's 80. On a real axis the drive and the controller do not share a CPU, so the
-controller never waits for the drive's tick; in the one-CPU UML guest the responder must
-likewise preempt the plant as soon as the Encoder frame arrives, not after the plant has sent
-the rest of its tick. The capture runs at FIFO 70, *below* both: it is woken by the same frames,
-and on one CPU a capture above the responder would put its own per-frame work between the frame
-and the answer. It may read late without harm -- the kernel stamped every frame on arrival --
-and it is real-time so that it is not starved like a SCHED_OTHER process behind the loops.
-(The UML guest also runs ksoftirqd at FIFO 90, see tools/testbed/uml.py.)
+Priorities (``--responder-priority``, ``--capture-priority``), highest first:
+
+* responder, SCHED_FIFO 82: above the plant. On a real axis the drive and the controller do not
+  share a CPU, so the controller never waits for the drive's tick; in the one-CPU UML guest the
+  responder must likewise preempt the plant as soon as the Encoder frame arrives, not wait until
+  the plant has sent the rest of its tick.
+* capture (this script), FIFO 81: *below* the responder, because it is woken by the same frame
+  and on one CPU a capture above the responder would put its own per-frame work between the
+  frame and the answer; it may read late without harm, the kernel stamped every frame on
+  arrival. *Above* the plant, so that a guest starved by host load (the plant's loop then takes
+  all the CPU the guest gets) cannot starve the bench itself; the price is that the plant's tick
+  waits for the capture's read, which no figure here measures. The children start at this
+  priority (inherited) and then take their own, so a Python start-up does not crawl behind the
+  plant as SCHED_OTHER would.
+* plant, FIFO 80 as shipped (config/plant.yaml).
+* the UML guest runs ksoftirqd at FIFO 90 (tools/testbed/uml.py).
 
 Where it runs: natively when ``--channel`` (vcan0) is usable here (``otsm-vcan``), else the
 script re-runs itself inside one user-mode-Linux guest session (``tools/uml_run.py``), so every
@@ -82,12 +89,12 @@ PLANT_YAML = ROOT / "config" / "plant.yaml"
 RESPONDERS = ("controller", "c", "python", "cangw")
 LABELS = {"controller": "otsm-controller", "c": "C echo", "python": "Python echo",
           "cangw": "kernel cangw"}
-RESPONDER_PRIORITY = 81
-CAPTURE_PRIORITY = 70
-#: The controller's feedback watchdog for the run (periods): a guest stall of a few ms must not
-#: latch a fault and turn the measured path into the safe-command path (bench_controller does
-#: the same).
-FEEDBACK_TIMEOUT_PERIODS = 50
+RESPONDER_PRIORITY = 82
+CAPTURE_PRIORITY = 81
+#: The controller's feedback watchdog for the run (periods, 1 s at 1 kHz): a stall of the guest
+#: under host load (tens of ms, measured) must not latch FEEDBACK_TIMEOUT and turn the measured
+#: path into the safe-command path. The watchdog is not what this bench measures.
+FEEDBACK_TIMEOUT_PERIODS = 1000
 QUANTILES = (("p50", 50.0), ("p99", 99.0), ("p999", 99.9))
 
 CAN_MTU = 16  # sizeof(struct can_frame)
@@ -95,7 +102,6 @@ TABLE_LEN = 256  # 16 alive counters x 16 answered counters
 #: Encoder frames kept waiting for an answer; older ones count as unanswered. Below 16, so a
 #: stale answer can never be paired with a frame one counter wrap later.
 PAIR_WINDOW = 8
-CAPTURE_POLL_S = 0.02
 FIRST_ANSWER_TIMEOUT_S = 60.0  # liveness guard (Python start in the guest is seconds)
 
 GUEST_CAVEAT = (
@@ -291,12 +297,13 @@ class Capture:
         return out
 
     def collect(self, seconds: float) -> list[Frame]:
-        """Every frame that arrives during the next *seconds*, read in batches."""
+        """Every frame that arrives during the next *seconds*: wait for one, then take all that
+        are queued (the Encoder frame and its answer, which ran first at a higher priority)."""
         out: list[Frame] = []
         end = time.monotonic() + seconds
+        recv_batch = self.src.recv_batch
         while (left := end - time.monotonic()) > 0:
-            time.sleep(min(CAPTURE_POLL_S, left))
-            out += self.drain()
+            out += [(t, m.arbitration_id, bytes(m.data)) for t, m in recv_batch(min(left, 0.1))]
         return out
 
     def close(self) -> None:
@@ -304,13 +311,13 @@ class Capture:
 
 
 def _sched_of(pid: int) -> str:
-    """``FIFO 81`` / ``OTHER``: what the process really runs at."""
+    """``FIFO 82`` / ``OTHER``: what the process really runs at."""
     try:
         pol = os.sched_getscheduler(pid)
         prio = os.sched_getparam(pid).sched_priority
     except OSError as exc:
         return f"? ({exc.strerror})"
-    pol &= ~os.SCHED_RESET_ON_FORK
+    pol &= ~os.SCHED_RESET_ON_FORK  # a flag, not a policy
     name = {os.SCHED_FIFO: "FIFO", os.SCHED_RR: "RR", os.SCHED_OTHER: "OTHER"}.get(pol, str(pol))
     return f"{name} {prio}" if prio else name
 
@@ -471,9 +478,14 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
 
     # SIGTERM (a timeout, kill) must stop the children too: they run in their own sessions.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    t_start = time.monotonic()
     info = _machine()
     pcfg = load_plant_config(PLANT_YAML)
-    workdir = Path(tempfile.mkdtemp(prefix="otsm-floor-"))
+    if args.logs:
+        workdir = Path(args.logs).resolve()
+        workdir.mkdir(parents=True, exist_ok=True)
+    else:
+        workdir = Path(tempfile.mkdtemp(prefix="otsm-floor-"))
     table_path = workdir / "echo_frames.bin"
     table_path.write_bytes(echo_table(pcfg.node_id))
     skipped: dict[str, str] = {}
@@ -489,11 +501,10 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
         elif (why := _load_can_gw()) is not None:
             skipped["cangw"] = why
     order = [r for r in args.responders if r not in skipped]
-    # Capture at FIFO capture_priority; children start as SCHED_OTHER (reset on fork) and take
-    # their own priorities, as they would under systemd.
+    # Capture at FIFO capture_priority. The children inherit it until they take their own: a
+    # Python start-up as SCHED_OTHER would crawl in the guest behind the plant's FIFO loop.
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
-                              os.sched_param(args.capture_priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.capture_priority))
     except OSError as exc:
         info["capture_sched_error"] = exc.strerror
     capture = Capture(args.channel, pcfg.node_id)
@@ -519,8 +530,8 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
         for rnd in range(1, args.rounds + 1):
             for name in order:
                 if not args.json:
-                    print(f"  round {rnd}/{args.rounds}: {LABELS[name]} ...", file=sys.stderr,
-                          flush=True)
+                    print(f"  [{time.monotonic() - t_start:6.1f} s] round {rnd}/{args.rounds}: "
+                          f"{LABELS[name]} ...", file=sys.stderr, flush=True)
                 ph, lat = run_phase(run, name, rnd)
                 phases.append(ph)
                 samples[name] += lat
@@ -534,8 +545,8 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
                                     "lateness_max_us", "commands_applied", "timeouts",
                                     "rejected") or k.startswith("rejected_")}
         info["loadavg_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
-        if args.keep:
-            result["workdir"] = str(workdir)
+        if args.logs:
+            result["logs"] = str(workdir)
         else:
             shutil.rmtree(workdir, ignore_errors=True)
     pooled = {name: summary(samples[name]) for name in order}
@@ -604,8 +615,8 @@ def format_report(r: dict[str, Any]) -> str:
     ]
     pr = r.get("priorities")
     if pr:
-        lines.append(f"  priorities: responder {pr['responder']} > plant {pr['plant']} > "
-                     f"capture {pr['capture']}; ksoftirqd {pr['ksoftirqd']}")
+        lines.append(f"  priorities: responder {pr['responder']} > capture {pr['capture']} > "
+                     f"plant {pr['plant']}; ksoftirqd {pr['ksoftirqd']}")
     for name, why in r["skipped"].items():
         lines.append(f"  skipped {LABELS[name]}: {why}")
     lines.append(f"  {'pooled':<20} {'n':>6} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}")
@@ -628,6 +639,8 @@ def format_report(r: dict[str, Any]) -> str:
                  f"{pl.get('rejected')}, command timeouts {pl.get('timeouts')} (between turns)")
     if r.get("caveat"):
         lines.append(f"  caveat: {r['caveat']}")
+    if r.get("logs"):
+        lines.append(f"  logs: {r['logs']}")
     return "\n".join(lines)
 
 
@@ -649,9 +662,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--responder-priority", type=int, default=RESPONDER_PRIORITY,
                    help=f"SCHED_FIFO of each responder [{RESPONDER_PRIORITY}]")
     p.add_argument("--capture-priority", type=int, default=CAPTURE_PRIORITY,
-                   help=f"SCHED_FIFO of the capture, below the plant [{CAPTURE_PRIORITY}]")
+                   help="SCHED_FIFO of the capture, below the responders and above the plant "
+                        f"[{CAPTURE_PRIORITY}]")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    p.add_argument("--keep", action="store_true", help="keep the children's logs (path printed)")
+    p.add_argument("--logs", metavar="DIR",
+                   help="keep the children's logs in DIR (default: a temp dir, removed)")
     p.add_argument("--uml-timeout", type=float, default=None, help=argparse.SUPPRESS)
     # the Python echo as a process of its own (started by the bench)
     p.add_argument("--py-echo", action="store_true", help=argparse.SUPPRESS)
@@ -696,6 +711,8 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     for flag in ("responder_priority", "capture_priority"):
         if not 1 <= getattr(args, flag) <= 99:
             p.error(f"--{flag.replace('_', '-')} must be in 1..99")
+    if args.capture_priority >= args.responder_priority:
+        p.error("--capture-priority must be below --responder-priority (see --help)")
 
 
 def _in_guest(args: argparse.Namespace, argv: list[str], why: str) -> int:
@@ -706,12 +723,16 @@ def _in_guest(args: argparse.Namespace, argv: list[str], why: str) -> int:
     host = {"node": platform.node(), "cpus": os.cpu_count(),
             "loadavg": " ".join(f"{x:.2f}" for x in os.getloadavg())}
     env = dict(os.environ, OTSM_FLOOR_HOST=json.dumps(host))
-    per_turn = args.seconds + args.warmup + 15.0  # + a Python start in the guest
-    timeout = args.uml_timeout or 180.0 + args.rounds * len(args.responders) * per_turn
+    per_turn = args.seconds + args.warmup + 60.0  # + a Python start in a loaded guest
+    timeout = args.uml_timeout or 300.0 + args.rounds * len(args.responders) * per_turn
     inner = [sys.executable, str(Path(__file__).resolve()), *argv, "--where", "native"]
+    shares = []
+    if args.logs:  # a host dir, so the logs outlive the guest
+        Path(args.logs).mkdir(parents=True, exist_ok=True)
+        shares.append(str(Path(args.logs).resolve()))
     try:
         rc = run_in_guest(inner, cwd=os.getcwd(), env=env, timeout=timeout,
-                          channels=[args.channel])
+                          channels=[args.channel], shares=shares)
     except (UmlError, ValueError) as exc:
         print(f"bench_floor: the UML guest could not run: {exc}", file=sys.stderr)
         return 1
