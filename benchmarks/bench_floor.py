@@ -96,6 +96,10 @@ CAPTURE_PRIORITY = 81
 #: path into the safe-command path. The watchdog is not what this bench measures.
 FEEDBACK_TIMEOUT_PERIODS = 1000
 QUANTILES = (("p50", 50.0), ("p99", 99.0), ("p999", 99.9))
+#: A turn in which the plant sent fewer than this share of its due Encoder frames lost whole
+#: periods: host stalls (other guests, other jobs) or, on one CPU, a responder busy for longer
+#: than a period. Such turns are flagged, never left out (that would hide the second cause).
+STEADY_TICKS = 0.95
 
 CAN_MTU = 16  # sizeof(struct can_frame)
 TABLE_LEN = 256  # 16 alive counters x 16 answered counters
@@ -257,6 +261,21 @@ def ratio(a: dict[str, Any], b: dict[str, Any], key: str) -> float | None:
     if x is None or not y:
         return None
     return round(x / y, 2)
+
+
+def pool(phases: Sequence[dict[str, Any]], samples: Sequence[Sequence[float]]) -> dict[str, Any]:
+    """Figures per responder pooled over its turns that ran, and their ratios to the C echo:
+    ``{turns, pooled: {name: summary}, ratios: {"name/c": {p50, p99}}}``."""
+    by_name: dict[str, list[float]] = {}
+    turns = 0
+    for ph, lat in zip(phases, samples, strict=True):
+        if "error" not in ph:
+            turns += 1
+            by_name.setdefault(ph["responder"], []).extend(lat)
+    pooled = {name: summary(v) for name, v in by_name.items()}
+    ratios = {f"{name}/c": {k: ratio(pooled[name], pooled["c"], k) for k in ("p50", "p99")}
+              for name in ("controller", "python", "cangw") if name in pooled and "c" in pooled}
+    return {"turns": turns, "pooled": pooled, "ratios": ratios}
 
 
 def would_reject(frames: Iterable[Frame], node_id: int, cmd_id: int) -> dict[str, int]:
@@ -432,6 +451,7 @@ def run_phase(run: Run, name: str, rnd: int) -> tuple[dict[str, Any], list[float
         if child is not None and child.proc is not None:
             info["sched"] = _sched_of(child.proc.pid)
         cap.collect(a.warmup)
+        drops0 = cap.src.kernel_drops
         t0 = time.monotonic()
         frames = cap.collect(a.seconds)
         info["seconds"] = round(time.monotonic() - t0, 2)
@@ -447,7 +467,8 @@ def run_phase(run: Run, name: str, rnd: int) -> tuple[dict[str, Any], list[float
     info |= {"latency_us": summary(p.latency_us), "encoders": p.encoders, "answers": p.answers,
              "unanswered": p.unanswered, "orphans": p.orphans,
              "plant_would_reject": would_reject(frames, run.node_id, run.cmd_id),
-             "capture_kernel_drops": cap.src.kernel_drops}
+             "capture_kernel_drops": cap.src.kernel_drops - drops0,
+             "lost_ticks": p.encoders < STEADY_TICKS * info["expected_encoders"]}
     if name == "controller" and child is not None:
         st = last_event(child.log_path, "stats")
         info["daemon"] = {k: st.get(k) for k in (
@@ -513,7 +534,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
                             "--scenario", args.scenario, "--interface", "socketcan",
                             "--channel", args.channel], workdir)
     phases: list[dict[str, Any]] = []
-    samples: dict[str, list[float]] = {r: [] for r in order}
+    samples: list[list[float]] = []  # per phase
     result: dict[str, Any] = {"info": info, "skipped": skipped}
     try:
         plant.start()
@@ -534,7 +555,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
                           f"{LABELS[name]} ...", file=sys.stderr, flush=True)
                 ph, lat = run_phase(run, name, rnd)
                 phases.append(ph)
-                samples[name] += lat
+                samples.append(lat)
                 if not args.json:
                     print(format_phase(ph), flush=True)
     finally:
@@ -549,12 +570,8 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
             result["logs"] = str(workdir)
         else:
             shutil.rmtree(workdir, ignore_errors=True)
-    pooled = {name: summary(samples[name]) for name in order}
-    c = pooled.get("c", {})
-    ratios: dict[str, Any] = {}
-    for name in ("controller", "python", "cangw"):
-        if name in pooled and c:
-            ratios[f"{name}/c"] = {k: ratio(pooled[name], c, k) for k in ("p50", "p99")}
+    every = pool(phases, samples)
+    pooled, ratios = every["pooled"], every["ratios"]
     per_round = []
     for rnd in range(1, args.rounds + 1):
         by = {p["responder"]: p.get("latency_us", {}) for p in phases if p["round"] == rnd}
@@ -577,7 +594,7 @@ def _fmt(v: Any) -> str:
 
 PHASE_HEADER = (f"  {'rnd':>3}  {'responder':<16} {'n':>6} {'p50':>8} {'p99':>8} {'p99.9':>8} "
                 f"{'max':>8}  {'unans':>5} {'orph':>5} {'ticks':>11}  {'plant-rej':<10} sched"
-                "  (us; ticks: Encoder frames seen / due)")
+                f"  (us; ticks: Encoder frames seen / due)")
 
 
 def format_phase(ph: dict[str, Any]) -> str:
@@ -589,7 +606,7 @@ def format_phase(ph: dict[str, Any]) -> str:
             + " ".join(f"{_fmt(s[k]):>8}" for k in ("p50", "p99", "p999", "max"))
             + f"  {ph['unanswered']:>5} {ph['orphans']:>5} "
             + f"{str(ph['encoders']) + '/' + str(ph['expected_encoders']):>11}  {rej:<10} "
-            + ph.get("sched", ""))
+            + ph.get("sched", "") + ("  LOST TICKS" if ph.get("lost_ticks") else ""))
     if ph.get("capture_kernel_drops"):
         line += f"\n        capture socket overflowed: {ph['capture_kernel_drops']} frames lost"
     d = ph.get("daemon")
@@ -599,6 +616,19 @@ def format_phase(ph: dict[str, Any]) -> str:
                  f"{d['cpu_percent']} %, faults {d['faults']}, safe commands "
                  f"{d['safe_commands']}")
     return line
+
+
+def _format_pool(title: str, pooled: dict[str, Any], ratios: dict[str, Any]) -> list[str]:
+    lines = [f"  {title:<28} {'n':>6} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}"]
+    for name, s in pooled.items():
+        lines.append(f"    {LABELS[name]:<26} {s['n']:>6} "
+                     + " ".join(f"{_fmt(s[k]):>8}" for k in ("p50", "p99", "p999", "max")))
+    for key in ("controller/c", "python/c", "cangw/c"):
+        if key in ratios:
+            a, b = key.split("/")
+            lines.append(f"    ratio {LABELS[a]} / {LABELS[b]}: p50 {_fmt(ratios[key]['p50'])}x,"
+                         f" p99 {_fmt(ratios[key]['p99'])}x")
+    return lines
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -619,16 +649,15 @@ def format_report(r: dict[str, Any]) -> str:
                      f"plant {pr['plant']}; ksoftirqd {pr['ksoftirqd']}")
     for name, why in r["skipped"].items():
         lines.append(f"  skipped {LABELS[name]}: {why}")
-    lines.append(f"  {'pooled':<20} {'n':>6} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}")
-    for name, s in r["pooled"].items():
-        lines.append(f"  {LABELS[name]:<20} {s['n']:>6} "
-                     + " ".join(f"{_fmt(s[k]):>8}" for k in ("p50", "p99", "p999", "max")))
+    ran = [ph for ph in r["phases"] if "error" not in ph]
+    lines += _format_pool(f"pooled, {len(ran)} turns", r["pooled"], r["ratios"])
+    lossy = [ph for ph in ran if ph.get("lost_ticks")]
+    if lossy:
+        lines.append(f"  LOST TICKS: {len(lossy)} of {len(ran)} turns saw fewer than "
+                     f"{STEADY_TICKS:.0%} of the plant's Encoder frames (whole periods lost: host "
+                     "stalls, or a responder busy longer than a period on one CPU); their tails "
+                     "show it")
     ra = r["ratios"]
-    for key in ("controller/c", "python/c", "cangw/c"):
-        if key in ra:
-            a, b = key.split("/")
-            lines.append(f"  ratio {LABELS[a]} / {LABELS[b]}: p50 {_fmt(ra[key]['p50'])}x, "
-                         f"p99 {_fmt(ra[key]['p99'])}x")
     if ra.get("controller/c_per_round"):
         lines.append("  controller / C per round: " + "; ".join(
             f"p50 {_fmt(x['p50'])}x p99 {_fmt(x['p99'])}x" for x in ra["controller/c_per_round"]))

@@ -214,3 +214,18 @@ def test_ratios():
     assert floor.ratio({"p50": 150.0}, {"p50": 25.0}, "p50") == 6.0
     assert floor.ratio({"p50": 150.0}, {"p50": None}, "p50") is None
     assert floor.ratio({}, {"p50": 25.0}, "p50") is None
+
+
+def test_pool_pools_every_turn_that_ran_and_skips_failed_ones():
+    phases = [{"responder": "controller", "round": 1},
+              {"responder": "c", "round": 1},
+              {"responder": "controller", "round": 2, "lost_ticks": True},
+              {"responder": "c", "round": 2, "error": "no answer on the bus"}]
+    samples = [[100.0, 120.0, 140.0], [20.0, 20.0, 20.0], [160.0], [999.0]]
+    out = floor.pool(phases, samples)
+    assert out["turns"] == 3
+    assert out["pooled"]["c"] == {"p50": 20.0, "p99": 20.0, "p999": 20.0, "max": 20.0, "n": 3}
+    # 100, 120, 140, 160: rank q/100 * 3
+    assert out["pooled"]["controller"] == {"p50": 130.0, "p99": 159.4, "p999": 159.9,
+                                           "max": 160.0, "n": 4}
+    assert out["ratios"] == {"controller/c": {"p50": 6.5, "p99": 7.97}}
