@@ -4,7 +4,9 @@
 One 1 kHz plant (``otsm-plant --scenario none``, real-time setup as shipped: SCHED_FIFO 80) is
 answered in turn, A/B/A/B for ``--rounds`` rounds of ``--seconds`` each, by
 
-* ``controller``: ``otsm-controller --auto-enable``, the real daemon with its shipped config;
+* ``controller``: ``otsm-controller --auto-enable``, the real daemon with its shipped config but
+  for ``realtime.priority`` (the responder priority below) and a 1 s feedback watchdog (a guest
+  stall under host load must not latch FEEDBACK_TIMEOUT and put it on its safe-command path);
 * ``c``: ``benchmarks/floor_echo.c``, compiled here with ``cc``: a raw AF_CAN socket that answers
   each Encoder frame with a precomputed ForceCommand (one read, one write);
 * ``python``: the same in Python (``socket.AF_CAN``, ``recv_into`` a preallocated buffer, the same
@@ -24,7 +26,9 @@ so its answers are paired by their alive counter, which is the Encoder's.
 Reaction latency = kernel receive timestamp of the Encoder frame -> kernel timestamp of the
 ForceCommand answering it, both from an independent capture socket (SO_TIMESTAMPNS, with
 SO_RXQ_OVFL counting what the kernel dropped: ``otsm-trace record``'s socket reader), paired by
-the ``answers`` field in arrival order.
+the ``answers`` field in arrival order. Each turn also counts the plant's Encoder frames against
+those due: a turn below 95 % is flagged LOST TICKS (whole periods lost -- host stalls, or a
+responder busy longer than a period on one CPU) and still pooled.
 
 Priorities (``--responder-priority``, ``--capture-priority``), highest first:
 
@@ -45,7 +49,8 @@ Priorities (``--responder-priority``, ``--capture-priority``), highest first:
 
 Where it runs: natively when ``--channel`` (vcan0) is usable here (``otsm-vcan``), else the
 script re-runs itself inside one user-mode-Linux guest session (``tools/uml_run.py``), so every
-responder is measured on the same kernel, CPU and load. Guest figures are several times native
+responder is measured on the same kernel, CPU and load (run under ``tools/uml_run.py`` by hand,
+it finds vcan0 and runs natively in that guest). Guest figures are several times native
 ones (every system call is a ptrace round trip through the host); compare responders within one
 run -- the ratios -- not with native figures.
 
@@ -742,6 +747,12 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             p.error(f"--{flag.replace('_', '-')} must be in 1..99")
     if args.capture_priority >= args.responder_priority:
         p.error("--capture-priority must be below --responder-priority (see --help)")
+    from otsm_rt.config import ConfigError, load_scenario
+
+    try:  # on the host, before a guest boots
+        load_scenario(args.scenario)
+    except ConfigError as exc:
+        p.error(f"--scenario: {exc}")
 
 
 def _in_guest(args: argparse.Namespace, argv: list[str], why: str) -> int:
