@@ -45,7 +45,8 @@ Priorities (``--responder-priority``, ``--capture-priority``), highest first:
   priority (inherited) and then take their own, so a Python start-up does not crawl behind the
   plant as SCHED_OTHER would.
 * plant, FIFO 80 as shipped (config/plant.yaml).
-* the UML guest runs ksoftirqd at FIFO 90 (tools/testbed/uml.py).
+* the UML guest runs ksoftirqd at FIFO 90 (tools/testbed/uml.py), and this script turns the
+  guest kernel's RT throttling off (see ``_rt_throttling``; a native host's is left alone).
 
 Where it runs: natively when ``--channel`` (vcan0) is usable here (``otsm-vcan``), else the
 script re-runs itself inside one user-mode-Linux guest session (``tools/uml_run.py``), so every
@@ -346,6 +347,33 @@ def _sched_of(pid: int) -> str:
     return f"{name} {prio}" if prio else name
 
 
+RT_RUNTIME = "/proc/sys/kernel/sched_rt_runtime_us"
+
+
+def _rt_throttling(guest: bool) -> str:
+    """Turn the kernel's RT throttling off in the UML guest (never natively); say what it is.
+
+    Why: in a guest on a loaded host the real-time tasks' accounted run time reaches the default
+    950 ms per 1 s, and the kernel then freezes every FIFO task for the rest of the second:
+    a ~58 ms gap once per second (measured), which a responder is caught in with a probability
+    that grows with its own run time per frame -- a guest artifact that would land on the
+    slowest responder. The guest is this run's own kernel; a host's setting is left alone.
+    """
+    try:
+        with open(RT_RUNTIME) as fh:
+            runtime = fh.read().strip()
+    except OSError as exc:
+        return f"unknown ({exc.strerror})"
+    if not guest or runtime == "-1":
+        return "off" if runtime == "-1" else f"on ({runtime} us per second)"
+    try:
+        with open(RT_RUNTIME, "w") as fh:
+            fh.write("-1\n")
+    except OSError as exc:
+        return f"on ({runtime} us per second; cannot turn it off: {exc.strerror})"
+    return f"off for this guest (was {runtime} us per second)"
+
+
 def _load_can_gw() -> str | None:
     """None when the kernel's can-gw module is loaded (loading it if needed), else why not."""
     if os.path.isdir("/sys/module/can_gw"):
@@ -533,6 +561,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.capture_priority))
     except OSError as exc:
         info["capture_sched_error"] = exc.strerror
+    info["rt_throttling"] = _rt_throttling(info["machine"] == "UML guest")
     capture = Capture(args.channel, pcfg.node_id)
     run = Run(args, workdir, pcfg.node_id, capture, table_path, echo_exe, skipped, pcfg.period_s)
     plant = Child("plant", [sys.executable, "-m", "plant_emulator", "--config", str(PLANT_YAML),
@@ -651,7 +680,8 @@ def format_report(r: dict[str, Any]) -> str:
     pr = r.get("priorities")
     if pr:
         lines.append(f"  priorities: responder {pr['responder']} > capture {pr['capture']} > "
-                     f"plant {pr['plant']}; ksoftirqd {pr['ksoftirqd']}")
+                     f"plant {pr['plant']}; ksoftirqd {pr['ksoftirqd']}; RT throttling "
+                     f"{i.get('rt_throttling')}")
     for name, why in r["skipped"].items():
         lines.append(f"  skipped {LABELS[name]}: {why}")
     ran = [ph for ph in r["phases"] if "error" not in ph]
