@@ -102,7 +102,11 @@ __all__ = [
     "cantools_database",
     "decode",
     "encode",
+    "encoder_fields",
+    "force_word",
     "frame_id",
+    "seal",
+    "word_of",
     "split_id",
     "to_signals",
 ]
@@ -620,9 +624,14 @@ def _enc_force(f: ForceCommand) -> int:
     x = f.force
     if not -FLOAT_LIMIT <= x <= FLOAT_LIMIT:
         _f32_bits(f, "force", x)
-    bits = _u32_unpack(_f32_pack(x))[0]
-    flags = (1 if f.safe else 0) | (2 if f.fault else 0)
-    return (c << 8) | (a << 12) | (bits << 16) | (flags << 48)
+    return force_word(x, a, f.safe, f.fault, c)
+
+
+def force_word(force: float, answers: int, safe: bool, fault: bool, counter: int) -> int:
+    """The unsealed 64-bit ForceCommand word (CRC byte 0) from plain, already checked values:
+    the one layout :func:`encode` and the controller's lean SocketCAN path both use."""
+    return ((counter << 8) | (answers << 12) | (_u32_unpack(_f32_pack(force))[0] << 16)
+            | ((1 if safe else 0) | (2 if fault else 0)) << 48)
 
 
 def _enc_setpoint(f: Setpoint) -> int:
@@ -738,20 +747,24 @@ def encode(frame: Frame, node_id: int) -> can.Message:
     if not 0 <= node_id <= NODE_MAX:
         _check_node(node_id)
     aid = (node_id << 5) | t
-    w = enc(frame)
-    # e2e.crc_word inlined (saves a call on the hot path; tests check both agree)
-    t16 = _T16
-    s = t16[((w >> 8) & 0xFFFF) ^ 0xFF]
-    s = t16[((w >> 24) & 0xFFFF) ^ s]
-    s = t16[((w >> 40) & 0xFFFF) ^ s]
-    w |= t16[((w >> 56) ^ s) | (_DIDS[(aid << 4) | ((w >> 8) & 0x0F)] << 8)] ^ 0xFF
     return _Message(
         arbitration_id=aid,
         is_extended_id=False,
         dlc=DLC,
-        data=bytearray(w.to_bytes(8, "little")),
+        data=bytearray(seal(enc(frame), aid).to_bytes(8, "little")),
         is_rx=False,
     )
+
+
+def seal(w: int, aid: int) -> int:
+    """*w* (byte 0 zero) with its E2E CRC for *aid* in byte 0: the sending half of the wire
+    format, shared by :func:`encode` and the lean path (e2e.crc_word inlined; tests check both
+    agree)."""
+    t16 = _T16
+    s = t16[((w >> 8) & 0xFFFF) ^ 0xFF]
+    s = t16[((w >> 24) & 0xFFFF) ^ s]
+    s = t16[((w >> 40) & 0xFFFF) ^ s]
+    return w | t16[((w >> 56) ^ s) | (_DIDS[(aid << 4) | ((w >> 8) & 0x0F)] << 8)] ^ 0xFF
 
 
 # ---------------------------------------------------------------------------------------------
@@ -771,13 +784,19 @@ _FAULTS: tuple[Fault, ...] = tuple(Fault(v) for v in range(_FAULT_MASK + 1))
 _EMUFLAGS: tuple[EmuFlag, ...] = tuple(EmuFlag(v) for v in range(_EMUFLAG_MASK + 1))
 
 
-def _dec_encoder(w: int, data: Any, aid: int) -> Encoder:
-    return Encoder(
+def encoder_fields(w: int) -> tuple[float, float, int, int]:
+    """``(position, velocity, status, counter)`` of a checked Encoder word (no field can be
+    out of range): what :func:`decode` puts in an :class:`Encoder`, for the lean path too."""
+    return (
         ((((w >> 16) & _M28) ^ _S28) - _S28) / _P_DIV,
         (((w >> 44) ^ _S20) - _S20) / _V_DIV,
         (w >> 12) & 0x0F,
         (w >> 8) & 0x0F,
     )
+
+
+def _dec_encoder(w: int, data: Any, aid: int) -> Encoder:
+    return Encoder(*encoder_fields(w))
 
 
 def _float32(w: int, shift: int, data: Any, offset: int, aid: int, field: str) -> float:
@@ -924,6 +943,13 @@ def _decode(msg: can.Message) -> Frame:
     if msg.dlc != DLC or len(data) != DLC or msg.is_fd:
         what = "CAN FD frame" if msg.is_fd else f"dlc {msg.dlc}, {len(data)} data bytes"
         raise _reject(Reject.WRONG_DLC, aid, f"{what}, expected classic CAN with 8 bytes")
+    return dec(word_of(data, aid), data, aid)
+
+
+def word_of(data: Any, aid: int) -> int:
+    """The 64-bit word of 8 data bytes received under the defined 11-bit *aid*, CRC checked
+    (raises DecodeError BAD_CRC): the receiving half of the wire format, shared by
+    :func:`decode` and the lean path. Field checks follow in the type's decoder."""
     w = _u64_unpack(data)[0]
     c = (w >> 8) & 0x0F
     t16 = _T16  # e2e.crc_word inlined
@@ -935,7 +961,7 @@ def _decode(msg: can.Message) -> Frame:
         raise _reject(
             Reject.BAD_CRC, aid, f"CRC 0x{w & 0xFF:02X}, expected 0x{crc:02X} (counter {c})"
         )
-    return dec(w, data, aid)
+    return w
 
 
 def decode(msg: can.Message) -> Frame:

@@ -29,7 +29,17 @@ from collections.abc import Iterable
 
 import can
 
-from .codec import NODE_MAX, DecodeError, Frame, MsgType, Reject, _decode, split_id
+from .codec import (
+    _DECODERS,
+    NODE_MAX,
+    DecodeError,
+    Frame,
+    MsgType,
+    Reject,
+    _decode,
+    split_id,
+    word_of,
+)
 
 __all__ = ["RxValidator"]
 
@@ -86,22 +96,47 @@ class RxValidator:
             return self._reject(exc.reason, exc.detail)
         except Exception as exc:  # never raise: a malformed object is a malformed frame
             return self._reject(Reject.WRONG_DLC, f"malformed frame object: {exc!r}")
-        c = frame.counter
+        return frame if self._in_sequence(aid, frame.counter, last) else None
+
+    def check_data(self, aid: int, data: bytes | bytearray | memoryview) -> Frame | None:
+        """:meth:`check` for a classic 8-byte data frame under an accepted standard *aid*
+        (the caller, the lean path, has checked that), from its bytes: the same verdicts."""
+        try:
+            w = word_of(data, aid)
+            frame = _DECODERS[aid & 0x1F](w, data, aid)  # type: ignore[misc]
+        except DecodeError as exc:
+            return self._reject(exc.reason, exc.detail)
+        return frame if self._in_sequence(aid, frame.counter, self._last[aid]) else None
+
+    def check_word(self, aid: int, data: bytes | bytearray | memoryview) -> int:
+        """:meth:`check_data` for a type whose fields cannot be out of range (Encoder): the
+        checked 64-bit word, or -1 if rejected. No frame object (the lean hot path)."""
+        try:
+            w = word_of(data, aid)
+        except DecodeError as exc:
+            self._reject(exc.reason, exc.detail)
+            return -1
+        return w if self._in_sequence(aid, (w >> 8) & 0x0F, self._last[aid]) else -1
+
+    def _in_sequence(self, aid: int, c: int, last: int) -> bool:
+        """The alive-counter rule of the module docstring; counts a rejection."""
         if last != _FRESH:
             d = (c - last) & 0x0F
             if d != 1:
                 if d == 0:
-                    return self._reject(Reject.REPEATED, f"id 0x{aid:03X}: counter {c} repeated")
+                    self._reject(Reject.REPEATED, f"id 0x{aid:03X}: counter {c} repeated")
+                    return False
                 if d > self.max_delta:
                     self._last[aid] = c  # re-sync: judge the next frame against this one
-                    return self._reject(
+                    self._reject(
                         Reject.WRONG_SEQUENCE,
                         f"id 0x{aid:03X}: counter {c} after {last} (delta {d} > {self.max_delta})",
                     )
+                    return False
                 self.lost_frames += d - 1
         self._last[aid] = c
         self.accepted += 1
-        return frame
+        return True
 
     def _not_ours(self, msg: can.Message) -> None:
         """Slow path: say why a frame that is not an accepted id of this node is dropped."""
