@@ -105,6 +105,7 @@ __all__ = [
     "encoder_fields",
     "force_word",
     "frame_id",
+    "message",
     "seal",
     "word_of",
     "split_id",
@@ -747,11 +748,16 @@ def encode(frame: Frame, node_id: int) -> can.Message:
     if not 0 <= node_id <= NODE_MAX:
         _check_node(node_id)
     aid = (node_id << 5) | t
+    return message(aid, seal(enc(frame), aid))
+
+
+def message(aid: int, w: int) -> can.Message:
+    """The python-can message carrying the sealed word *w* under the standard id *aid*."""
     return _Message(
         arbitration_id=aid,
         is_extended_id=False,
         dlc=DLC,
-        data=bytearray(seal(enc(frame), aid).to_bytes(8, "little")),
+        data=bytearray(w.to_bytes(8, "little")),
         is_rx=False,
     )
 

@@ -102,8 +102,9 @@ _F_LIMIT = Fault.LIMIT
 _STALE_BIT = int(DriveStatus.STALE_COMMANDS)
 #: Faults after which the feedback is still trusted: safe_state brake may stop the axis.
 _BRAKE_FAULTS = int(Fault.LIMIT | Fault.BUS_ERROR)
-_ForceCommand = codec.ForceCommand
-_encode = codec.encode
+_force_word = codec.force_word
+_seal = codec.seal
+_encoder_fields = codec.encoder_fields
 
 
 def fault_names(faults: int) -> str:
@@ -274,53 +275,105 @@ class ControllerCore:
         one ForceCommand per batch: that answer, or the safe command a fault in the batch asks
         for.
         """
-        out: list[can.Message] = []
-        newest = None
-        newest_at = 0.0
-        first = math.inf
-        ids = self._ids
-        enc_id = self._enc_id
-        check = self.validator.check
-        self.batches += 1
+        self.begin_batch()
+        take = self.take
         for arrival, msg in batch:
-            if arrival < first:
-                first = arrival
-            if msg.is_error_frame:
-                self._on_error_frame(msg, now)
-                continue
-            aid = msg.arbitration_id
-            if aid not in ids:
-                # Not ours (a backend without filtering, or a shared bus): ignore, not a reject.
-                self.foreign_frames += 1
-                continue
-            lost0 = self.validator.lost_frames
-            frame = check(msg)
-            if aid == enc_id:
-                if frame is None:
-                    self._on_feedback_rejected(now)
-                    continue
-                self._on_feedback(frame, self.validator.lost_frames - lost0, arrival, now)
-                if newest is not None:
-                    self.superseded += 1
-                newest, newest_at = (frame, msg), arrival
-                continue
+            take(arrival, msg, now)
+        w = self.finish_batch(now)
+        out = self._b_out
+        if w >= 0:
+            self._answer = m = codec.message(self._cmd_id, w)
+            out.append(m)
+        return out
+
+    # The batch protocol, shared by on_frames and the lean SocketCAN path (otsm_rt.lean):
+    # begin_batch(); take()/take_encoder() per frame in receive order; finish_batch().
+    def begin_batch(self) -> None:
+        """Start one wake-up's batch."""
+        self.batches += 1
+        self._b_out: list[can.Message] = []
+        self._b_first = math.inf
+        self._b_newest = False
+
+    def take(self, arrival: float, msg: can.Message, now: float) -> None:
+        """One frame of the batch as a python-can message (every kind of frame)."""
+        if arrival < self._b_first:
+            self._b_first = arrival
+        if msg.is_error_frame:
+            self._on_error_frame(msg, now)
+            return
+        aid = msg.arbitration_id
+        if aid not in self._ids:
+            # Not ours (a backend without filtering, or a shared bus): ignore, not a reject.
+            self.foreign_frames += 1
+            return
+        v = self.validator
+        lost0 = v.lost_frames
+        frame = v.check(msg)
+        if aid == self._enc_id:
             if frame is None:
-                self._on_host_rejected(now)
-                continue
-            self.host_link.push(sv.OK)
-            if aid == self._sp_id:
-                self._on_setpoint(frame, arrival)
-            else:
-                out += self._on_control(frame, arrival)
-        if now - first > self.timeout:
-            self.on_loop_gap(now - first, now)
-        if newest is not None:
-            out += self._respond(newest[0], newest[1], newest_at, now)
+                self._on_feedback_rejected(now)
+                return
+            self._encoder(frame.position, frame.velocity, frame.status, frame.counter,
+                          v.lost_frames - lost0, msg.timestamp, arrival, now)
+            return
+        self._host_frame(aid, frame, arrival)
+
+    def take_encoder(self, arrival: float, data: Any, stamp: float, now: float) -> None:
+        """One Encoder frame of this node (classic, standard id, 8 bytes) from its bytes:
+        :meth:`take` without a message object. *stamp*: its receive time, wall clock."""
+        if arrival < self._b_first:
+            self._b_first = arrival
+        v = self.validator
+        lost0 = v.lost_frames
+        w = v.check_word(self._enc_id, data)
+        if w < 0:
+            self._on_feedback_rejected(now)
+            return
+        x, vel, status, counter = _encoder_fields(w)
+        self._encoder(x, vel, status, counter, v.lost_frames - lost0, stamp, arrival, now)
+
+    def take_host(self, arrival: float, aid: int, data: Any, now: float) -> None:
+        """One Setpoint/Control frame of this node (classic, standard id, 8 bytes), bytes."""
+        if arrival < self._b_first:
+            self._b_first = arrival
+        self._host_frame(aid, self.validator.check_data(aid, data), arrival)
+
+    def finish_batch(self, now: float) -> int:
+        """End the batch: the sealed ForceCommand word answering its newest valid Encoder
+        frame (-1: none), the other frames to send in ``_b_out`` (the safe command a fault
+        in the batch asks for among them when there is no answer)."""
+        if now - self._b_first > self.timeout:
+            self.on_loop_gap(now - self._b_first, now)
+        w = -1
+        if self._b_newest:
+            w = self._respond(self._b_x, self._b_v, self._b_counter, self._b_stamp,
+                              self._b_at, now)
         if self._safe_due:
             self._safe_due = False
-            if not any(m.arbitration_id == self._cmd_id for m in out):
-                out.append(self._safe_command())
-        return out
+            if w < 0 and not any(m.arbitration_id == self._cmd_id for m in self._b_out):
+                self._b_out.append(self._safe_command())
+        return w
+
+    def _encoder(self, x: float, v: float, status: int, counter: int, lost: int, stamp: float,
+                 arrival: float, now: float) -> None:
+        """A valid Encoder frame of the batch: supervised now, the newest one answered later."""
+        self._on_feedback(x, v, status, counter, lost, arrival, now)
+        if self._b_newest:
+            self.superseded += 1
+        self._b_newest = True
+        self._b_x, self._b_v, self._b_counter = x, v, counter
+        self._b_stamp, self._b_at = stamp, arrival
+
+    def _host_frame(self, aid: int, frame: Any, arrival: float) -> None:
+        if frame is None:
+            self._on_host_rejected(arrival)
+            return
+        self.host_link.push(sv.OK)
+        if aid == self._sp_id:
+            self._on_setpoint(frame, arrival)
+        else:
+            self._b_out += self._on_control(frame, arrival)
 
     def on_loop_gap(self, gap: float, now: float) -> None:
         """The loop was away *gap* seconds (stalled, descheduled, SIGSTOP). Longer than the
@@ -361,15 +414,21 @@ class ControllerCore:
 
     def on_sent(self, msg: can.Message, t_wall: float) -> None:
         """The loop handed *msg* to the socket at wall time *t_wall* (receive-timestamp domain)."""
-        aid = msg.arbitration_id
+        answer = msg is self._answer
+        if answer:
+            self._answer = None
+        self.sent(msg.arbitration_id, t_wall if answer else None)
+
+    def sent(self, aid: int, t_wall: float | None) -> None:
+        """A frame under *aid* left through the socket; *t_wall*: when, if it answered the
+        batch's Encoder frame (its reaction latency is then measured)."""
         self.sent_by_id[aid] = self.sent_by_id.get(aid, 0) + 1
         if self.consecutive_send_failures or self.bus_failing:
             self.consecutive_send_failures = 0
             if self.bus_failing:
                 self.bus_failing = False
                 olog.event(self.log, "bus_recovered", detail="send succeeded again")
-        if msg is self._answer:
-            self._answer = None
+        if t_wall is not None:
             lat = t_wall - self._answer_rx
             if 0.0 <= lat < 1.0:
                 us = lat * 1e6
@@ -378,7 +437,7 @@ class ControllerCore:
             else:  # no usable receive timestamp (clock step, backend without timestamps)
                 self.latency_discarded += 1
 
-    def on_send_error(self, msg: can.Message, exc: BaseException, now: float) -> None:
+    def on_send_error(self, msg: can.Message | None, exc: BaseException, now: float) -> None:
         """A send failed: FAULT(BUS_OFF). Commands are re-sent by the normal schedule."""
         self.send_failures += 1
         self.consecutive_send_failures += 1
@@ -465,21 +524,19 @@ class ControllerCore:
         }
 
     # ------------------------------------------------------------------ handlers
-    def _on_feedback(self, frame: Any, lost: int, arrival: float, now: float) -> None:
+    def _on_feedback(self, x: float, v: float, status: int, counter: int, lost: int,
+                     arrival: float, now: float) -> None:
         """Every valid Encoder frame, answered or not: supervision, watchdog, drive, limits."""
         link = self.feedback_link
         if lost:
             link.push(sv.NODATA, lost)
         if link.push(sv.OK) is LinkState.NODATA:
             self._link_fault(link, Fault.FEEDBACK_TIMEOUT, "too many encoder frames missing")
-        x = frame.position
-        v = frame.velocity
-        self.last_answered = frame.counter
+        self.last_answered = counter
         self.last_position = x
         self.last_velocity = v
         if self._fb_last is None or arrival > self._fb_last:
             self._fb_last = arrival
-        status = frame.status
         if status != self.drive_status:
             # A flapping drive bit (e.g. its command timeout on a stalled bus) must not turn the
             # per-frame path into a logging loop: at most one line per second, with a count.
@@ -494,7 +551,7 @@ class ControllerCore:
             self.drive_status = status
         if self._fb_lost:
             self._fb_lost = False
-            olog.event(self.log, "feedback_resumed", counter=frame.counter,
+            olog.event(self.log, "feedback_resumed", counter=counter,
                        state=self.state.name)
         if self.state is _INIT:
             self._set_state(_READY, "valid feedback")
@@ -516,9 +573,10 @@ class ControllerCore:
                         position_min=lim.position_min, position_max=lim.position_max,
                         velocity_max=lim.velocity_max)
 
-    def _respond(self, frame: Any, msg: can.Message, arrival: float,
-                now: float) -> list[can.Message]:
-        """The ForceCommand for the newest valid Encoder frame of a batch, if it is fresh."""
+    def _respond(self, x: float, v: float, counter: int, stamp: float, arrival: float,
+                 now: float) -> int:
+        """The sealed ForceCommand word for the newest valid Encoder frame of a batch, if it
+        is fresh (-1: no answer; an internal error puts the safe command in ``_b_out``)."""
         age = now - arrival
         if age > self.max_age:
             self.stale += 1
@@ -530,10 +588,8 @@ class ControllerCore:
                             age_ms=round(age * 1e3, 3), max_age_ms=round(self.max_age * 1e3, 3),
                             frames=self._stale_run)
                 self._safe_due = True
-            return []
+            return -1
         self._stale_run = 0
-        x = frame.position
-        v = frame.velocity
         state = self.state
         if state is _ACTIVE:
             ref = self.reference
@@ -546,8 +602,9 @@ class ControllerCore:
                 # NaN u must never reach the wire; NaN s gives u = 0 by sign(NaN) := 0, which
                 # would be an *active* zero: an uncontrolled axis with no fault. Both: a bug.
                 self._safe_due = False
-                return self.on_internal_error(
+                self._b_out += self.on_internal_error(
                     ValueError(f"law returned u={u!r} s={s!r} at x={x!r} v={v!r}"), now)
+                return -1
             U = self.U
             if u > U:
                 u = U
@@ -555,7 +612,7 @@ class ControllerCore:
                 u = -U
             self.regime.update(s, u)
             self.last_s = s
-            cmd = _ForceCommand(u, frame.counter, False, False, self._cmd_ctr.next())
+            w = _force_word(u, counter, False, False, self._cmd_ctr.next())
         else:
             u = 0.0
             if self._braking:
@@ -567,16 +624,14 @@ class ControllerCore:
                     self._braking = False
                     olog.event(self.log, "braked_to_standstill", velocity=v,
                                state=state.name)
-            cmd = _ForceCommand(u, frame.counter, True, state is _FAULT, self._cmd_ctr.next())
+            w = _force_word(u, counter, True, state is _FAULT, self._cmd_ctr.next())
             self.safe_commands += 1
         self.last_force = u
-        out = _encode(cmd, self.node_id)
-        self._answer = out
-        self._answer_rx = msg.timestamp
+        self._answer_rx = stamp
         self.cycles += 1
         self.commands += 1
         self._safe_due = False
-        return [out]
+        return _seal(w, self._cmd_id)
 
     def _on_setpoint(self, frame: Any, now: float) -> None:
         p = frame.position
