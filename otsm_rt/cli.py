@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop cleanly after S seconds (benches, tests)")
     p.add_argument("--no-rt", action="store_true",
                    help="skip the real-time setup (SCHED_FIFO, mlockall, affinity, gc policy)")
+    p.add_argument("--no-lean", action="store_true",
+                   help="on SocketCAN, use python-can's generic recv/send path instead of the "
+                        "lean raw-socket one (the start line says which runs)")
     return p
 
 
@@ -71,7 +74,8 @@ class ControllerDaemon(Daemon):
 
     def serve(self) -> int:
         return run(self.bus, self.core, self.notifier, duration=self.args.duration,
-                   stop=self.stop, reopen=self.open_bus)
+                   stop=self.stop, reopen=self.open_bus,
+                   lean=False if self.args.no_lean else None)
 
     def report(self, usage: dict[str, Any]) -> None:
         st = self.core.stats()

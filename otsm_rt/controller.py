@@ -73,6 +73,7 @@ from otsm_rt import supervision as sv
 from otsm_rt.bus import ERROR_REASONS, describe, error_reasons, send_final
 from otsm_rt.codec import ControlCmd, DriveStatus, Fault, LinkState, MsgType, Reject, State, Target
 from otsm_rt.config import ControllerConfig
+from otsm_rt.lean import LeanPort, lean_capable
 from otsm_rt.reference import Reference
 from otsm_rt.regime import RegimeTracker
 from otsm_rt.stats import Ring, count_ids
@@ -884,7 +885,7 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
         reopen: Callable[[], can.BusABC] | None = None,
         clock: Callable[[], float] = time.monotonic, wall: Callable[[], float] = time.time,
         hooks: LoopHooks | None = None, log: Any = None,
-        sleep: Callable[[float], None] = time.sleep) -> int:
+        sleep: Callable[[float], None] = time.sleep, lean: bool | None = None) -> int:
     """Run the controller loop on *bus* until *stop* is set, STOP arrives or *duration* ends.
 
     Returns 0. Never raises on bus errors: a failing send/recv latches FAULT(BUS_OFF), the loop
@@ -898,6 +899,10 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
     ``(arrival, msg)``. A timed wake-up later than the feedback timeout is an overrun. The
     reopen backoff (REOPEN_BACKOFF_S) only starts over once a frame was received again: a
     reopen that "succeeds" on a link that is down (bind works there) does not reset it.
+
+    *lean*: drive a SocketCAN bus' raw socket through :class:`otsm_rt.lean.LeanPort` (same
+    batch protocol, no can.Message; see that module). None (auto): on SocketCAN yes, on every
+    other backend the generic path; False forces the generic path.
     """
     log = log if log is not None else _log
     stop = stop if stop is not None else threading.Event()
@@ -915,6 +920,15 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
     revision = core.revision
     backoff_i = 0
     batch: list[can.Message] = []
+    use_lean = lean is not False
+
+    def port_for(b: can.BusABC) -> LeanPort | None:
+        if not (use_lean and lean_capable(b)):
+            return None
+        return LeanPort(b.socket, core._cmd_id, MAX_DRAIN, clock=clock, wall=wall)
+
+    port = port_for(bus)
+    n = 0
 
     def transmit(msgs: Sequence[can.Message], now: float) -> None:
         nonlocal dead
@@ -929,11 +943,24 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
             else:
                 core.on_sent(m, wall())
 
+    def transmit_answer(p: LeanPort, w: int, now: float) -> None:
+        nonlocal dead
+        try:
+            p.send_answer(w)
+        except OSError as exc:
+            core.on_send_error(None, exc, now)
+            if _is_dead_bus_error(exc) or (core.consecutive_send_failures
+                                           >= SEND_FAILURES_BEFORE_REOPEN):
+                dead = True
+        else:
+            core.sent(core._cmd_id, p.sent_at())
+
     dead = False
     crashed: BaseException | None = None
     if notifier is not None:
         notifier.ready(core.status_line())
     olog.event(log, "running", bus=describe(bus), node_id=core.node_id,
+               path="lean" if port is not None else "generic",
                period_ms=core.period * 1e3, timeout_ms=round(core.timeout * 1e3, 3),
                max_feedback_age_ms=round(core.max_age * 1e3, 3),
                safe_state="brake" if core.brake else "zero",
@@ -953,6 +980,7 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
                                                 clock, log, sleep)
                 recv = bus.recv
                 send = bus.send
+                port = port_for(bus)
                 now = clock()
                 next_ping = now
                 continue
@@ -969,19 +997,26 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
             t_wait = now
             rx_exc: BaseException | None = None
             batch.clear()
+            n = 0
             try:
-                msg = recv(timeout)
-                if msg is not None:
-                    batch.append(msg)
-                    while len(batch) < MAX_DRAIN:
-                        m = recv(0.0)
-                        if m is None:
-                            break
-                        batch.append(m)
+                if port is not None:
+                    n = port.drain(timeout)
+                else:
+                    msg = recv(timeout)
+                    if msg is not None:
+                        batch.append(msg)
+                        while len(batch) < MAX_DRAIN:
+                            m = recv(0.0)
+                            if m is None:
+                                break
+                            batch.append(m)
+                        n = len(batch)
             except Exception as exc:  # any receive failure is a bus failure, never a crash
                 rx_exc = exc
-            now = clock()
-            if not batch:
+                if port is None:
+                    n = len(batch)
+            now = clock() if port is None else port.now()
+            if not n:
                 if rx_exc is not None:
                     for m in core.on_bus_down(rx_exc, now):
                         try:  # best effort; success is not "recovered" (receiving failed)
@@ -996,7 +1031,18 @@ def run(bus: can.BusABC, core: ControllerCore, notifier: Any = None, *,
             else:
                 backoff_i = 0  # frames flow again: the next failure starts the backoff over
             try:
-                if batch:
+                if n and port is not None:
+                    if on_frame is not None:  # a test seam: it sees the frames as messages
+                        for i in range(n):
+                            on_frame(port.message(i))
+                        now = port.now()
+                    core.clock_offset = port.offset
+                    out, w = port.feed(core, n, now)
+                    if out:
+                        transmit(out, now)
+                    if w >= 0:
+                        transmit_answer(port, w, now)
+                elif n:
                     if on_frame is not None:
                         for m in batch:
                             on_frame(m)

@@ -349,6 +349,19 @@ def write_configs(scenario: Any, out: Path, channel: str, interface: str) -> tup
     return cpath, ppath
 
 
+def bench_priorities(ccfg: Any, pcfg: Any) -> dict[str, Any]:
+    """SCHED_FIFO priorities of the bench's loops: the controller strictly above the plant.
+
+    Why: on a real axis the drive and the controller do not share a CPU; in a one-CPU guest a
+    controller at the plant's priority waits for the plant's whole tick before it may answer
+    the frame that tick sent, which measures the scheduler, not the controller. So the
+    controller runs at least one above the plant (raised here when its config says otherwise).
+    """
+    c, pl = int(ccfg.realtime.priority), int(pcfg.realtime.priority)
+    return {"controller": max(c, pl + 1), "plant": pl,
+            "why": "controller above the plant: on one CPU it must not wait for the plant's tick"}
+
+
 def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
                   relax: str | None = None) -> dict[str, Any]:
     """Start recorder, controller, plant; run; stop in order; return what happened.
@@ -374,6 +387,9 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
         if COMMAND_TIMEOUT_KEY in relaxed:
             extra_p = ["--set", f"command_timeout_periods={pcfg.command_timeout_periods!r}",
                        "--set", f"stale_command_periods={pcfg.stale_command_periods!r}"]
+    prio = bench_priorities(*configs)
+    if prio["controller"] != configs[0].realtime.priority:
+        extra_c += ["--set", f"realtime.priority={prio['controller']}"]
     mcap = out / "run.mcap"
     py = sys.executable
     rt = ["--no-rt"] if args.no_rt else []
@@ -393,7 +409,8 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
     children = [recorder, controller, plant]
     tty = (sys.stderr.isatty() or os.environ.get("OTSM_BENCH_PROGRESS") == "1") and not args.json
     result: dict[str, Any] = {"children": children, "mcap": mcap, "errors": [],
-                              "configs": configs, "relaxed_timeouts": relaxed}
+                              "configs": configs, "relaxed_timeouts": relaxed,
+                              "priorities": {**prio, "rt": not args.no_rt}}
     died: set[str] = set()
     try:
         # The recorder first and alone: everything the controller and the plant send is then
@@ -459,6 +476,7 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
     ccfg, pcfg = run.get("configs") or (scenario.controller, scenario.plant)
     relaxed: dict[str, Any] = run.get("relaxed_timeouts") or {}
     report["relaxed_timeouts"] = relaxed
+    report["priorities"] = run.get("priorities")
     # Bus gaps are judged against the timeouts as configured (before any relaxation): how often
     # the strict watchdogs would have tripped on this run.
     strict = {
@@ -564,6 +582,10 @@ def format_report(r: dict[str, Any]) -> str:
     ]
     if isinstance(st, float) and to and left is None:
         lines[-1] += f"   ({st / to:.2f}x the time-optimal {to:.3f} s)"
+    pr = r.get("priorities")
+    if pr:
+        lines.append(f"  priorities        controller {pr['controller']} > plant {pr['plant']}"
+                     f" (SCHED_FIFO{'' if pr.get('rt', True) else ', not applied: --no-rt'})")
     if isinstance(left, float):
         lines[-1] += (f"   (entered the band at {entered:.3f} s, LEFT it at {left:.3f} s)"
                       if isinstance(entered, float) else f"   (left the band at {left:.3f} s)")
