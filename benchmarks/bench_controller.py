@@ -189,7 +189,7 @@ def bench_loop(duration: float, rt: bool) -> dict:
             "final_x": plant.x, "state": core.state.name, "realtime": box.get("rt", "off")}
 
 
-def bench_socketcan(channel: str, duration: float, rt: bool) -> dict:
+def bench_socketcan(channel: str, duration: float, rt: bool, lean: bool = True) -> dict:
     """otsm-controller as a subprocess on SocketCAN *channel*, the plant here, 1 kHz."""
     import signal
     import socket
@@ -207,6 +207,8 @@ def bench_socketcan(channel: str, duration: float, rt: bool) -> dict:
             channel, "--auto-enable", "--set", "watchdog.feedback_timeout_periods=50"]
     if not rt:
         args.append("--no-rt")
+    if not lean:
+        args.append("--no-lean")  # A/B: python-can's generic recv/send path
     for o in os.environ.get("OTSM_BENCH_SET", "").split():
         args += ["--set", o]  # e.g. OTSM_BENCH_SET="realtime.mlockall=false"
     proc = subprocess.Popen(args, cwd=repo, stderr=err, stdout=subprocess.DEVNULL,
@@ -253,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rt", action="store_true",
                     help="SCHED_FIFO for the controller thread (needs privileges)")
     ap.add_argument("--channel", help="SocketCAN channel: measure the daemon process over it")
+    ap.add_argument("--no-lean", action="store_true",
+                    help="with --channel: the daemon's generic python-can path, not the lean one")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.duration) and args.duration > 0):
         ap.error("--duration must be > 0")
@@ -266,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
         in_guest = bool(os.environ.get("OTSM_UML_GUEST"))
         info["transport"] = (f"SocketCAN {args.channel}, controller and plant in two processes"
                              + (" (inside the user-mode-Linux guest)" if in_guest else ""))
-        sc = bench_socketcan(args.channel, args.duration, args.rt)
+        info["path"] = "generic" if args.no_lean else "lean"
+        sc = bench_socketcan(args.channel, args.duration, args.rt, lean=not args.no_lean)
         if args.json:
             print(json.dumps({"info": info, "socketcan": sc}))
             return 0 if sc["rc"] == 0 else 1
