@@ -155,11 +155,8 @@ realtime:
   # Real-time process setup. Without the privileges (CAP_SYS_NICE, CAP_IPC_LOCK, or the systemd
   # unit's LimitRTPRIO/LimitMEMLOCK) each step only logs a warning and the controller runs anyway.
   enabled: true
-  # SCHED_FIFO priority 1..99. Keep it below the CAN interrupt threads (ksoftirqd, irq/*-can),
-  # and above the plant emulator (plant.yaml: 80) when both share a CPU: the controller must
-  # not wait for the plant's tick to answer the frame that tick sent (on a real axis the drive
-  # is another machine). otsm-bench keeps the controller above the plant whatever this says.
-  priority: 81
+  # SCHED_FIFO priority 1..99. Keep it below the CAN interrupt threads (ksoftirqd, irq/*-can).
+  priority: 80
   # CPU affinity: a list of CPU numbers, e.g. [1] (ideally an isolated CPU), or null for none.
   cpus: null
   # Lock all current and future memory (mlockall) so page faults cannot stall the loop.

@@ -139,7 +139,7 @@ bus:
 realtime:
   # As in controller.yaml. Without privileges each step only warns.
   enabled: true
-  priority: 80          # SCHED_FIFO 1..99; below the controller (81), see controller.yaml
+  priority: 80          # SCHED_FIFO 1..99
   cpus: null            # CPU affinity list, e.g. [0], or null
   mlockall: true
   gc: freeze            # freeze, disable or 'off' (quoted)
