@@ -38,6 +38,11 @@ stamp and the sample) is taken as ``now``; a step forwards makes frames look old
 safe side). A receiver that reads SO_TIMESTAMPNS itself feeds ``on_frames`` with
 ``(arrival, msg)`` pairs on the loop's clock directly.
 
+Two receive paths, one set of decisions: ``on_frames`` is built on the batch protocol
+(``begin_batch``, ``take``/``take_encoder``/``take_host`` per frame, ``finish_batch``), which
+works on plain values; on SocketCAN :func:`run` feeds it from the raw socket without any
+``can.Message`` (:mod:`otsm_rt.lean`), on every other backend from python-can's messages.
+
 The ``otsm-controller`` process around them (command line, configuration, real time, signals)
 is :mod:`otsm_rt.cli`.
 

@@ -191,3 +191,18 @@ def test_check_data_and_word_reject_like_check(raw: bytes, seal: bool, t: MsgTyp
     else:
         assert b.check_data(aid, memoryview(bytearray(data))) == ref
     assert (b.counts, b.last_reason, b.last_detail) == (a.counts, a.last_reason, a.last_detail)
+
+
+def test_the_lean_path_is_chosen_on_socketcan_only() -> None:
+    """Auto selection: python-can's SocketCAN bus (it has the raw socket), no other backend."""
+    from otsm_rt.lean import lean_capable
+
+    class SocketcanBus:  # the name and the socket attribute are what the choice looks at
+        socket = FakeSocket()
+
+    bus = can.Bus(interface="virtual", channel="otsm-lean-choice")
+    try:
+        assert not lean_capable(bus)
+    finally:
+        bus.shutdown()
+    assert lean_capable(SocketcanBus())  # type: ignore[arg-type]
