@@ -434,6 +434,19 @@ def axis_tag(k: int, n: int) -> str:
     return "" if n == 1 else str(k)
 
 
+def bench_priorities(ccfg: Any, pcfg: Any) -> dict[str, Any]:
+    """SCHED_FIFO priorities of the bench's loops: the controller strictly above the plant.
+
+    Why: on a real axis the drive and the controller do not share a CPU; in a one-CPU guest a
+    controller at the plant's priority waits for the plant's whole tick before it may answer
+    the frame that tick sent, which measures the scheduler, not the controller. So the
+    controller runs at least one above the plant (raised here when its config says otherwise).
+    """
+    c, pl = int(ccfg.realtime.priority), int(pcfg.realtime.priority)
+    return {"controller": max(c, pl + 1), "plant": pl,
+            "why": "controller above the plant: on one CPU it must not wait for the plant's tick"}
+
+
 def role(child_name: str) -> str:
     """``plant`` / ``controller`` / ``recorder`` of a child name (``plant2`` -> ``plant``)."""
     return child_name.rstrip("0123456789")
@@ -485,6 +498,9 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
         a_args = axis_args(args, k) if n > 1 else args
         configs, relaxed, extra_c, extra_p = _relax_args(a_args, relax,
                                                          child_configs(args, cpath, ppath))
+        prio = bench_priorities(*configs)
+        if prio["controller"] != configs[0].realtime.priority:
+            extra_c += ["--set", f"realtime.priority={prio['controller']}"]
         controller = Child(f"controller{tag}", [
             py, "-m", "otsm_rt.cli", "--config", str(cpath), "--interface", "socketcan",
             "--channel", args.channel, "--auto-enable", *rt, *args.controller_arg, *extra_c],
@@ -504,7 +520,8 @@ def run_processes(args: argparse.Namespace, scenario: Any, out: Path,
     tty = (sys.stderr.isatty() or os.environ.get("OTSM_BENCH_PROGRESS") == "1") and not args.json
     result: dict[str, Any] = {"children": children, "mcap": mcap, "errors": [],
                               "configs": axes[0]["configs"],
-                              "relaxed_timeouts": axes[0]["relaxed_timeouts"], "axes": axes}
+                              "relaxed_timeouts": axes[0]["relaxed_timeouts"], "axes": axes,
+                              "priorities": {**prio, "rt": not args.no_rt}}
 
     def fail(c: Child, text: str) -> None:
         """A single axis' or the recorder's failure goes to the run; with several axes an
@@ -598,6 +615,7 @@ def build_report(args: argparse.Namespace, scenario: Any, out: Path, run: dict[s
     ccfg, pcfg = run.get("configs") or (scenario.controller, scenario.plant)
     relaxed: dict[str, Any] = run.get("relaxed_timeouts") or {}
     report["relaxed_timeouts"] = relaxed
+    report["priorities"] = run.get("priorities")
     # Bus gaps are judged against the timeouts as configured (before any relaxation): how often
     # the strict watchdogs would have tripped on this run.
     strict = {
@@ -781,6 +799,10 @@ def format_report(r: dict[str, Any]) -> str:
     ]
     if isinstance(st, float) and to and left is None:
         lines[-1] += f"   ({st / to:.2f}x the time-optimal {to:.3f} s)"
+    pr = r.get("priorities")
+    if pr:
+        lines.append(f"  priorities        controller {pr['controller']} > plant {pr['plant']}"
+                     f" (SCHED_FIFO{'' if pr.get('rt', True) else ', not applied: --no-rt'})")
     if isinstance(left, float):
         lines[-1] += (f"   (entered the band at {entered:.3f} s, LEFT it at {left:.3f} s)"
                       if isinstance(entered, float) else f"   (left the band at {left:.3f} s)")
