@@ -437,7 +437,7 @@ def _responder_argv(run: Run, name: str) -> list[str]:
     a = run.args
     prio = str(a.responder_priority)
     if name == "controller":
-        return [sys.executable, "-m", "otsm_rt.controller", "--config", str(CONTROLLER_YAML),
+        return [sys.executable, "-m", "otsm_rt.cli", "--config", str(CONTROLLER_YAML),
                 "--interface", "socketcan", "--channel", a.channel, "--auto-enable",
                 "--set", f"realtime.priority={prio}",
                 "--set", f"watchdog.feedback_timeout_periods={FEEDBACK_TIMEOUT_PERIODS}"]

@@ -229,3 +229,15 @@ def test_pool_pools_every_turn_that_ran_and_skips_failed_ones():
     assert out["pooled"]["controller"] == {"p50": 130.0, "p99": 159.4, "p999": 159.9,
                                            "max": 160.0, "n": 4}
     assert out["ratios"] == {"controller/c": {"p50": 6.5, "p99": 7.97}}
+
+
+def test_the_controller_turn_runs_the_real_daemon():
+    """The controller's command line starts otsm-controller itself (a module that is not the
+    daemon's entry point would run nothing, and the turn would measure silence)."""
+    args = floor._parser().parse_args([])
+    run = floor.Run(args, Path("."), 0, None, Path("t"), None, {}, 1e-3)
+    argv = floor._responder_argv(run, "controller")
+    i = argv.index("-m")
+    r = subprocess.run([sys.executable, "-m", argv[i + 1], "--help"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and "otsm-controller" in r.stdout, r.stdout + r.stderr
