@@ -1128,6 +1128,25 @@ class Recorder:
         loss = self.recorder.loss
         writer = self.writer
         Empty = queue.Empty
+
+        def write(t_ns: int, msg: Any) -> None:
+            if msg.__class__ is LossMark:
+                loss(t_ns, msg)
+            else:
+                record(msg, t_ns)
+
+        def write_queued(limit: float) -> int:
+            """Write up to *limit* queued items without blocking; how many were written."""
+            n = 0
+            while n < limit:
+                try:
+                    t_ns, msg = get_nowait()
+                except Empty:
+                    break
+                write(t_ns, msg)
+                n += 1
+            return n
+
         error = ""
         poll = self.poll_s
         stopping = False
@@ -1136,18 +1155,7 @@ class Recorder:
             while True:
                 if poll > 0 or stopping:
                     # batches: the writer wakes ~1/poll times a second, not once per frame
-                    n = 0
-                    while n < 5000:
-                        try:
-                            t_ns, msg = get_nowait()
-                        except Empty:
-                            break
-                        if msg.__class__ is LossMark:
-                            loss(t_ns, msg)
-                        else:
-                            record(msg, t_ns)
-                        n += 1
-                    if n < 5000:
+                    if write_queued(5000) < 5000:
                         # never spin: at SCHED_FIFO a busy writer would starve the receive
                         # thread (same priority, one CPU) and the drain would never end
                         time.sleep(poll if not stopping else 0.001)
@@ -1157,15 +1165,8 @@ class Recorder:
                     except Empty:
                         pass
                     else:
-                        for _ in range(2000):  # drain a burst without re-checking the clock
-                            if msg.__class__ is LossMark:
-                                loss(t_ns, msg)
-                            else:
-                                record(msg, t_ns)
-                            try:
-                                t_ns, msg = get_nowait()
-                            except Empty:
-                                break
+                        write(t_ns, msg)
+                        write_queued(1999)  # drain a burst without re-checking the clock
                 writer.maybe_flush()
                 if not stopping:
                     if deadline is not None and time.monotonic() >= deadline \
@@ -1190,15 +1191,7 @@ class Recorder:
                 signal.signal(sig, old)
         if not error:
             try:
-                while True:  # what was received before the stop is written, not lost
-                    try:
-                        t_ns, msg = get_nowait()
-                    except Empty:
-                        break
-                    if msg.__class__ is LossMark:
-                        loss(t_ns, msg)
-                    else:
-                        record(msg, t_ns)
+                write_queued(math.inf)  # what was received before the stop is written, not lost
             except OSError as exc:
                 error = f"{self.out}: write failed: {exc.strerror or exc}"
         src = self.source
