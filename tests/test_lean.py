@@ -206,3 +206,183 @@ def test_the_lean_path_is_chosen_on_socketcan_only() -> None:
     finally:
         bus.shutdown()
     assert lean_capable(SocketcanBus())  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------ the real kernel path, on the host
+import socket  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+
+import pytest  # noqa: E402
+
+from otsm_rt.controller import LoopHooks, run  # noqa: E402
+from otsm_rt.lean import FrameSocketBus  # noqa: E402
+
+IO_TIMEOUT_S = 30.0  # liveness guard for a socketpair read, not a performance limit
+
+
+def _pair() -> tuple[socket.socket, socket.socket]:
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    b.setsockopt(socket.SOL_SOCKET, 35, 1)  # SO_TIMESTAMPNS
+    return a, b
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 0x7FF), st.sampled_from([CAN_MTU, CANFD_MTU]),
+                          st.binary(min_size=0, max_size=64)), min_size=1, max_size=20),
+       st.integers(1, 24))
+def test_recvmmsg_drains_what_the_recvmsg_loop_drains(frames, capacity) -> None:
+    """One recvmmsg and the recvmsg_into loop hand over the same frames, sizes and kernel stamps
+    (the stamps come from the kernel once per datagram, so the same queue is read twice via
+    MSG_PEEK-free copies: each path gets its own identical queue)."""
+    got = []
+    for mmsg in (True, False):
+        a, b = _pair()
+        port = LeanPort(b, 0x10, capacity, mmsg=mmsg)
+        assert port.uses_recvmmsg is mmsg
+        for cid, size, data in frames:
+            a.send((struct.pack("=IB3x", cid, min(len(data), 64)) + data).ljust(size, b"\0")[:size])
+        seen = []
+        while True:
+            n = port.drain(0.0)
+            if not n:
+                break
+            assert n <= capacity
+            seen += [(port.sizes[i], bytes(port.bufs[i][:port.sizes[i]]), port.stamps[i] > 0)
+                     for i in range(n)]
+        got.append(seen)
+        a.close()
+        b.close()
+    assert got[0] == got[1]
+    assert len(got[0]) == len(frames) and all(stamped for _, _, stamped in got[0])
+
+
+@pytest.mark.parametrize("mmsg", [True, False])
+def test_a_closed_peer_is_a_dead_bus_on_both_drains(mmsg) -> None:
+    a, b = _pair()
+    port = LeanPort(b, 0x10, 4, mmsg=mmsg)
+    a.send(raw_frame(encoder_msg(1, 0.0, 0.0, 0.0)))
+    a.close()
+    assert port.drain(0.5) == 1  # what came first is handed over
+    with pytest.raises(OSError, match="closed"):
+        port.drain(0.5)
+    b.close()
+
+
+def test_frame_socket_bus_channel_errors_name_the_problem() -> None:
+    with pytest.raises(ValueError, match="expected fd:N"):
+        FrameSocketBus(channel="vcan0")
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        with pytest.raises(ValueError, match="not a SOCK_SEQPACKET"):
+            FrameSocketBus(channel=f"fd:{s.fileno()}")
+    finally:
+        s.close()
+    a, b = _pair()
+    bus = can.Bus(interface="socketpair", channel=f"fd:{b.fileno()}")  # python-can's registry
+    try:
+        from otsm_rt.lean import lean_capable
+
+        assert isinstance(bus, FrameSocketBus) and lean_capable(bus)
+    finally:
+        bus.shutdown()
+        a.close()
+
+
+class _Plant:
+    """The test's end of the pair: Encoder frames out, ForceCommand answers back."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        sock.settimeout(IO_TIMEOUT_S)
+        self.counter = 0
+
+    def send(self, x: float = -0.5) -> int:
+        c = self.counter
+        self.counter = (c + 1) & 15
+        self.sock.send(raw_frame(encoder_msg(c, x, 0.0, 0.0)))
+        return c
+
+    def answer(self, timeout: float = IO_TIMEOUT_S) -> codec.ForceCommand | None:
+        """The next ForceCommand within *timeout* s (status frames in between are skipped)."""
+        end = time.monotonic() + timeout
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                return None
+            self.sock.settimeout(left)
+            try:
+                raw = self.sock.recv(72)
+            except TimeoutError:
+                return None
+            cid, = struct.unpack_from("=I", raw)
+            if cid == codec.frame_id(NODE, MsgType.FORCE_COMMAND):
+                return codec.decode(can.Message(arbitration_id=cid, data=raw[8:16],
+                                                is_extended_id=False))
+
+
+def _start(lean: bool, hooks: LoopHooks | None = None, timeout_periods: float = 10.0):
+    from otsm_rt.config.controller import WatchdogConfig
+
+    a, b = _pair()
+    cfg = ControllerConfig(mass=0.1, force_bound=1.0, period_s=1e-3, node_id=NODE,
+                           watchdog=WatchdogConfig(feedback_timeout_periods=timeout_periods))
+    core = ControllerCore(cfg, auto_enable=True)
+    bus = FrameSocketBus(sock=b)
+    stop = threading.Event()
+    th = threading.Thread(target=run, args=(bus, core), kwargs=dict(stop=stop, lean=lean,
+                                                                    hooks=hooks), daemon=True)
+    th.start()
+    return _Plant(a), core, stop, th
+
+
+@pytest.mark.parametrize("lean", [True, False], ids=["lean", "generic"])
+def test_run_answers_every_encoder_frame_over_a_real_socket(lean) -> None:
+    """The whole loop on the host's kernel: poll, drain, kernel stamps, core, send."""
+    plant, core, stop, th = _start(lean)
+    try:
+        for _ in range(30):
+            c = plant.send(-0.5)
+            cmd = plant.answer()
+            assert cmd is not None and cmd.answers == c
+            if not cmd.safe:
+                assert cmd.force == 1.0  # x = -0.5 at rest: full force towards 0
+            time.sleep(0.001)
+        assert core.state.name == "ACTIVE" and core.commands >= 30
+        assert core.latency_us.summary()["count"] > 0  # stamped by the kernel, measured
+    finally:
+        stop.set()
+        th.join(IO_TIMEOUT_S)
+        plant.sock.close()
+    assert not th.is_alive()
+
+
+@pytest.mark.parametrize("lean", [True, False], ids=["lean", "generic"])
+def test_after_a_stall_only_fresh_feedback_is_answered(lean) -> None:
+    """A loop stalled (a slow hook is a stalled loop) past max_feedback_age (2 ms) with a frame
+    in hand: no answer to it -- counted stale -- and the next fresh frame is answered again. The
+    feedback timeout is 1 s here, so the stall is not also a lost link."""
+    stall = threading.Event()
+
+    def on_frame(msg: can.Message) -> None:
+        if stall.is_set():
+            stall.clear()
+            time.sleep(0.02)  # 20 ms: ten times max_feedback_age
+
+    plant, core, stop, th = _start(lean, LoopHooks(on_frame=on_frame), timeout_periods=1000.0)
+    try:
+        for _ in range(5):
+            c = plant.send()
+            cmd = plant.answer()
+            assert cmd is not None and cmd.answers == c
+        stall.set()
+        plant.send()
+        assert plant.answer(timeout=0.2) is None  # the stale frame got no answer at all
+        assert core.stale == 1 and core.state.name == "ACTIVE"
+        c = plant.send()
+        cmd = plant.answer()
+        assert cmd is not None and cmd.answers == c and not cmd.safe
+    finally:
+        stop.set()
+        th.join(IO_TIMEOUT_S)
+        plant.sock.close()
