@@ -144,3 +144,4 @@ realtime:
   mlockall: true
   gc: freeze            # freeze, disable or 'off' (quoted)
   timer_slack_ns: 1     # ns >= 1, or null for the kernel default
+  cpu_dma_latency_us: 0 # PM QoS held while running (us >= 0), or null to leave it alone

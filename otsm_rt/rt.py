@@ -26,6 +26,7 @@ import logging
 import os
 import resource
 import signal
+import struct
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -191,6 +192,28 @@ class System:
     def get_timerslack(self) -> int:
         return self._prctl(PR_GET_TIMERSLACK)
 
+    # -- PM QoS --------------------------------------------------------------------------------
+    def cpuidle_driver(self) -> str | None:
+        """The cpuidle driver in use (``intel_idle``, ``acpi_idle``, ``haltpoll``...), or None
+        where the kernel has none (then there are no idle states to hold off)."""
+        text = self.read_text("/sys/devices/system/cpu/cpuidle/current_driver")
+        return (text.strip() or None) if text is not None else None
+
+    def hold_cpu_dma_latency(self, us: int) -> int:
+        """Open ``/dev/cpu_dma_latency`` and write *us*; the request lasts while the returned
+        descriptor stays open (the kernel drops it when the process ends, however it ends)."""
+        fd = os.open(CPU_DMA_LATENCY, os.O_WRONLY | os.O_CLOEXEC)
+        try:
+            os.write(fd, struct.pack("=i", us))
+        except OSError:
+            os.close(fd)
+            raise
+        return fd
+
+
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+_HELD: list[int] = []  # PM QoS descriptors held for the life of the process
+
 
 @dataclass(frozen=True)
 class RtBudget:
@@ -340,7 +363,9 @@ class RealtimeReport:
 
     ``sched``/``priority``: policy name and RT priority in effect; ``mlockall``: memory locked;
     ``affinity``: CPUs the thread may run on; ``gc``: ``frozen``/``disabled``/``enabled``;
-    ``timer_slack``: ns in effect (None if unknown); ``warnings``: one ``step: cause`` each.
+    ``timer_slack``: ns in effect (None if unknown); ``cpu_dma_latency``: the PM QoS request
+    held (``0us``), ``off`` (not asked), ``no-cpuidle`` (nothing to hold: the kernel has no
+    idle-state driver) or ``failed``; ``warnings``: one ``step: cause`` each.
     """
 
     enabled: bool
@@ -350,6 +375,7 @@ class RealtimeReport:
     affinity: tuple[int, ...] = ()
     gc: str = "enabled"
     timer_slack: int | None = None
+    cpu_dma_latency: str = "off"
     locked_kb: int | None = None
     warnings: list[str] = field(default_factory=list)
 
@@ -374,6 +400,7 @@ class RealtimeReport:
             "affinity": self.affinity,
             "gc": self.gc,
             "timer_slack_ns": self.timer_slack,
+            "cpu_dma_latency": self.cpu_dma_latency,
             "warnings": len(self.warnings),
         }
 
@@ -466,6 +493,7 @@ def setup_realtime(cfg: Any, log: logging.Logger | logging.LoggerAdapter | None 
     cpus = _cfg(cfg, "cpus", None)
     want_lock = bool(_cfg(cfg, "mlockall", True))
     slack = _cfg(cfg, "timer_slack_ns", 1)
+    dma = _cfg(cfg, "cpu_dma_latency_us", None)
 
     if enabled:
         # 1. CPU affinity
@@ -512,9 +540,12 @@ def setup_realtime(cfg: Any, log: logging.Logger | logging.LoggerAdapter | None 
                      f"{exc.strerror or exc}", error=_errname(exc))
             except AttributeError:
                 warn("timer_slack", "libc has no prctl on this platform")
-        # 4. gc policy (GcGuard re-applies it around the loop)
+        # 4. PM QoS: keep the CPUs out of idle states slower to leave than *dma* us
+        if dma is not None:
+            _hold_dma_latency(sys_, int(dma), report, warn)
+        # 5. gc policy (GcGuard re-applies it around the loop)
         _apply_gc(gc_mode)
-        # 5. SCHED_FIFO, last
+        # 6. SCHED_FIFO, last
         _setup_sched(sys_, priority, warn)
 
     report.sched, report.priority = _read_sched(sys_)
@@ -544,6 +575,35 @@ def setup_realtime(cfg: Any, log: logging.Logger | logging.LoggerAdapter | None 
         event(log, "realtime", level=logging.INFO if report.ok else logging.WARNING,
               **report.fields())
     return report
+
+
+def _hold_dma_latency(sys_: System, us: int, report: RealtimeReport, warn: Any) -> None:
+    """Why: measured on the host (issue 14), an idle vCPU leaving its halt state doubles the
+    controller's answer time (wake-up p50 63 -> 18 us, its own path 37 -> 15 us with 0 held),
+    because the caches are cold after each 1 ms nap. cyclictest does the same by default. The
+    cost is power: the CPU polls instead of halting while the daemon runs."""
+    driver = sys_.cpuidle_driver()
+    try:
+        fd = sys_.hold_cpu_dma_latency(us)
+    except OSError as exc:
+        if driver is None and exc.errno == errno.ENOENT:
+            report.cpu_dma_latency = "no-cpuidle"
+            return
+        report.cpu_dma_latency = "failed"
+        if exc.errno == errno.ENOENT:
+            hint = (f"ENOENT: no {CPU_DMA_LATENCY} although cpuidle driver {driver!r} is in use: "
+                    "under systemd PrivateDevices=yes, add BindPaths=-/dev/cpu_dma_latency and "
+                    "DeviceAllow=/dev/cpu_dma_latency w (the shipped units do)")
+        elif exc.errno in (errno.EACCES, errno.EPERM):
+            hint = (f"{_errname(exc)}: {CPU_DMA_LATENCY} is writable by root only (or a unit's "
+                    "DeviceAllow=/dev/cpu_dma_latency w); the CPU may enter deep idle states "
+                    "between frames")
+        else:
+            hint = f"{_errname(exc)}: {exc.strerror or exc}"
+        warn("cpu_dma_latency", hint, want_us=us, error=_errname(exc))
+        return
+    _HELD.append(fd)
+    report.cpu_dma_latency = f"{us}us"
 
 
 def _validate_cpus(cpus: Any) -> set[int]:

@@ -678,3 +678,13 @@ def test_config_modules_import_one_way():
             if isinstance(node, ast.ImportFrom) and node.level == 0:
                 assert node.module.split(".")[0] not in ("plant_emulator", "otsm_tools"), name
                 assert not node.module.startswith("otsm_rt.config"), name
+
+
+def test_cpu_dma_latency_us_defaults_to_0_takes_null_and_rejects_a_negative():
+    c = load_controller_config(CONTROLLER_YAML)
+    p = load_plant_config(PLANT_YAML)
+    assert c.realtime.cpu_dma_latency_us == 0 and p.realtime.cpu_dma_latency_us == 0
+    c = load_controller_config(CONTROLLER_YAML, ["realtime.cpu_dma_latency_us=null"])
+    assert c.realtime.cpu_dma_latency_us is None
+    with pytest.raises(ConfigError, match="realtime.cpu_dma_latency_us"):
+        load_controller_config(CONTROLLER_YAML, ["realtime.cpu_dma_latency_us=-1"])

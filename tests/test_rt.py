@@ -127,6 +127,11 @@ class FakeSystem(System):
     def get_timerslack(self):
         return self.slack
 
+    def hold_cpu_dma_latency(self, us):
+        self.calls.append(("dma", us))
+        self._maybe_fail("dma")
+        return 10_000 + us  # a descriptor number; nothing real is opened
+
 
 @pytest.fixture
 def caplog_rt(caplog):
@@ -481,10 +486,79 @@ def test_real_unprivileged_process_gets_warnings_not_a_crash():
     assert lock and "LimitMEMLOCK" in lock[0] and "lacks CAP_IPC_LOCK" in lock[0]
 
 
+def test_cpu_dma_latency_is_held_and_reported(tmp_path, monkeypatch):
+    held = []
+    monkeypatch.setattr(rt, "_HELD", held)
+    sys_ = FakeSystem(tmp_path)
+    sys_.write("/sys/devices/system/cpu/cpuidle/current_driver", "haltpoll\n")
+    r = setup_realtime(cfg(cpu_dma_latency_us=0), log(), system=sys_)
+    assert ("dma", 0) in sys_.calls and held == [10_000]  # kept open for the process's life
+    assert r.cpu_dma_latency == "0us" and not r.warnings_for("cpu_dma_latency")
+    assert "cpu_dma_latency=0us" in str(r)
+
+
+def test_cpu_dma_latency_not_asked_is_not_touched(tmp_path, monkeypatch):
+    monkeypatch.setattr(rt, "_HELD", [])
+    sys_ = FakeSystem(tmp_path)
+    r = setup_realtime(cfg(cpu_dma_latency_us=None), log(), system=sys_)
+    assert not any(c[0] == "dma" for c in sys_.calls) and r.cpu_dma_latency == "off"
+
+
+def test_cpu_dma_latency_without_cpuidle_is_nothing_to_hold(tmp_path, monkeypatch):
+    """No cpuidle driver (the UML guest): no idle states to keep the CPU out of, no warning."""
+    monkeypatch.setattr(rt, "_HELD", [])
+    sys_ = FakeSystem(tmp_path, fail={"dma": FileNotFoundError(errno.ENOENT, "No such file")})
+    r = setup_realtime(cfg(cpu_dma_latency_us=0), log(), system=sys_)
+    assert r.cpu_dma_latency == "no-cpuidle" and not r.warnings_for("cpu_dma_latency")
+
+
+@pytest.mark.parametrize("err, needle", [
+    (FileNotFoundError(errno.ENOENT, "No such file"), "BindPaths=-/dev/cpu_dma_latency"),
+    (PermissionError(errno.EACCES, "Permission denied"), "DeviceAllow=/dev/cpu_dma_latency w"),
+])
+def test_cpu_dma_latency_refused_warns_with_the_fix(tmp_path, monkeypatch, err, needle):
+    """A cpuidle driver in use but no device (PrivateDevices=yes) or no permission: a warning
+    that says how to fix it, and the controller runs anyway."""
+    monkeypatch.setattr(rt, "_HELD", [])
+    sys_ = FakeSystem(tmp_path, fail={"dma": err})
+    sys_.write("/sys/devices/system/cpu/cpuidle/current_driver", "intel_idle\n")
+    r = setup_realtime(cfg(cpu_dma_latency_us=0), log(), system=sys_)
+    assert r.cpu_dma_latency == "failed"
+    (w,) = r.warnings_for("cpu_dma_latency")
+    assert needle in w and errno.errorcode[err.errno] in w
+
+
+@pytest.mark.skipif(not os.path.exists(rt.CPU_DMA_LATENCY) or not os.access(rt.CPU_DMA_LATENCY,
+                                                                             os.W_OK),
+                    reason="no writable /dev/cpu_dma_latency on this kernel")
+def test_real_cpu_dma_latency_request_is_in_force_while_held_and_gone_after():
+    """The kernel's PM QoS target (reading the device gives it) is the held value while a child
+    holds it -- 7 us, unlikely to be anyone else's -- and back once the child has exited."""
+    code = ("import os, sys, time; from otsm_rt.rt import System; fd = System()"
+            ".hold_cpu_dma_latency(7); print('held', flush=True); sys.stdin.readline()")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    before = _pm_qos_target()
+    child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert child.stdout.readline().strip() == "held"
+        assert _pm_qos_target() == min(before, 7)
+    finally:
+        child.communicate("\n", timeout=30)
+    assert _pm_qos_target() == before
+
+
+def _pm_qos_target() -> int:
+    import struct
+
+    with open(rt.CPU_DMA_LATENCY, "rb") as fh:
+        return struct.unpack("=i", fh.read(4))[0]
+
+
 def test_report_str_is_logfmt_one_line():
     r = RealtimeReport(enabled=True, sched="SCHED_FIFO", priority=80, mlockall=True,
                        affinity=(1, 3), gc="frozen", timer_slack=1,
                        warnings=["affinity: x"])
     assert str(r) == ("enabled=true sched=SCHED_FIFO priority=80 mlockall=true affinity=1,3 "
-                      "gc=frozen timer_slack_ns=1 warnings=1")
+                      "gc=frozen timer_slack_ns=1 cpu_dma_latency=off warnings=1")
     assert not r.ok and r.realtime

@@ -190,6 +190,17 @@ def test_each_unit_reaches_active_with_ready_and_status(guest, unit):
     assert props["NRestarts"] == "0"
 
 
+def test_pm_qos_holder_is_pulled_in_and_skipped_without_the_device(guest):
+    """The RT units want otsm-cpu-latency.service; this guest's kernel has no PM QoS device, so
+    its condition skips it (no failed unit) and the axes run all the same."""
+    res = step(guest, "start")
+    pm = res[systemd_checks.PM_QOS]
+    assert pm["device"] is False  # UML: no cpuidle, no /dev/cpu_dma_latency
+    assert pm["props"]["LoadState"] == "loaded"
+    assert (pm["props"]["ActiveState"], pm["props"]["ConditionResult"]) == ("inactive", "no")
+    assert res[systemd_checks.CONTROLLER]["props"]["ActiveState"] == "active"
+
+
 def test_recorder_starts_on_a_fresh_system(guest):
     """The bug of issue #18: ExecStart= had no --interface and exited 2 on a fresh system."""
     res = step(guest, "start")[systemd_checks.RECORDER]

@@ -103,7 +103,7 @@ def allowed_syscalls(section: dict[str, list[str]]) -> set[str]:
 
 
 def fake_venv(d: Path) -> Path:
-    for name in ("otsm-controller", "otsm-plant", "otsm-trace"):
+    for name in ("otsm-controller", "otsm-plant", "otsm-trace", "python"):
         p = d / "bin" / name
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text("#!/bin/sh\nexit 0\n")
@@ -138,7 +138,8 @@ def rendered(tmp_path):
 def test_systemd_analyze_verify_every_unit(rendered):
     targets = [rendered / "otsm-controller@axis0.service",
                rendered / "otsm-plant-emulator.service",
-               rendered / "otsm-trace-record.service"]
+               rendered / "otsm-trace-record.service",
+               rendered / "otsm-cpu-latency.service"]
     res = verify(targets)
     assert res.returncode == 0 and res.stderr.strip() == "" and res.stdout.strip() == "", (
         f"systemd-analyze verify:\n{res.stdout}{res.stderr}")
@@ -500,3 +501,32 @@ def test_axes_dry_run_and_bad_counts(tmp_path):
     for bad in (["--axes", "0"], ["--axes", "65"], ["--axes", "2", "--axis", "x"]):
         rc, _, err = run_install("--root", str(tmp_path / "none"), *bad)
         assert rc == 2 and "--ax" in err, (bad, err)
+
+
+# ---------------------------------------------------------------- PM QoS holder
+def test_cpu_latency_unit_holds_the_request_as_root_with_nothing_else():
+    """otsm-cpu-latency.service: root for the device's mode only -- no capabilities, no
+    network, the one device -- skipped where the kernel has none, gone when nobody wants it."""
+    s = svc("otsm-cpu-latency.service")
+    assert one(s, "ExecStart").split() == [f"{install_units.DEFAULT_VENV}/bin/python", "-m",
+                                           "otsm_rt.pmqos", "--us", "0"]
+    assert "User" not in s and "DynamicUser" not in s           # root: the device is 0600 root
+    assert words(s, "CapabilityBoundingSet") == set()
+    assert one(s, "NoNewPrivileges") == "yes" and one(s, "PrivateNetwork") == "yes"
+    assert one(s, "PrivateDevices") == "yes"
+    assert one(s, "BindPaths") == "/dev/cpu_dma_latency"
+    assert one(s, "DeviceAllow") == "/dev/cpu_dma_latency w"
+    unit = parse_unit(UNITS / "otsm-cpu-latency.service")["Unit"]
+    assert one(unit, "ConditionPathExists") == "/dev/cpu_dma_latency"
+    assert one(unit, "StopWhenUnneeded") == "yes" and one(s, "Type") == "notify"
+    assert one(s, "RestrictRealtime") == "yes"
+
+
+@pytest.mark.parametrize("unit", RT_SERVICES)
+def test_axis_units_leave_pm_qos_to_the_holder(unit):
+    """A DynamicUser cannot open the root-only device: each RT unit wants the holder, starts
+    after it and tells its daemon not to try (no warning on every start)."""
+    u = parse_unit(UNITS / unit)["Unit"]
+    assert "otsm-cpu-latency.service" in words(u, "Wants")
+    assert "otsm-cpu-latency.service" in words(u, "After")
+    assert "--set realtime.cpu_dma_latency_us=null" in one(svc(unit), "ExecStart")

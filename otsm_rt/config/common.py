@@ -81,6 +81,7 @@ class RealtimeConfig:
     mlockall: bool = True
     gc: str = "freeze"
     timer_slack_ns: int | None = 1
+    cpu_dma_latency_us: int | None = 0
 
     def __post_init__(self) -> None:
         _set(self, "enabled", _bool(self.enabled, "enabled"))
@@ -100,3 +101,5 @@ class RealtimeConfig:
         _set(self, "mlockall", _bool(self.mlockall, "mlockall"))
         _set(self, "gc", _choice(self.gc, "gc", GC_MODES, bool_alias={False: "off"}))
         _set(self, "timer_slack_ns", _int_opt(self.timer_slack_ns, "timer_slack_ns", lo=1))
+        _set(self, "cpu_dma_latency_us", _int_opt(self.cpu_dma_latency_us, "cpu_dma_latency_us",
+                                                  lo=0))

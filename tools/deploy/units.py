@@ -27,6 +27,7 @@ SERVICE_UNITS = (
     "otsm-controller@.service",
     "otsm-plant-emulator.service",
     "otsm-trace-record.service",
+    "otsm-cpu-latency.service",
 )
 BENCH_FILES = (  # (source relative to the units dir, destination directory)
     ("80-vcan0.netdev", "/etc/systemd/network"),

@@ -40,6 +40,7 @@ EMULATOR = "otsm-plant-emulator.service"
 RECORDER = "otsm-trace-record.service"
 PROBE = "otsm-probe@axis0.service"
 VENV = "/opt/otsm/venv"
+PM_QOS = "otsm-cpu-latency.service"
 UNIT_PROPS = ("ActiveState", "SubState", "Result", "StatusText", "MainPID", "NRestarts",
               "ExecMainCode", "ExecMainStatus", "Type", "NotifyAccess", "WatchdogUSec")
 #: Liveness guard for anything that must happen (a unit reaching a state, frames arriving).
@@ -381,6 +382,7 @@ class Checks:
             "/etc/systemd/system/otsm-controller@.service",
             "/etc/systemd/system/otsm-plant-emulator.service",
             "/etc/systemd/system/otsm-trace-record.service",
+            "/etc/systemd/system/otsm-cpu-latency.service",
             "/etc/systemd/network/80-vcan0.netdev", "/etc/systemd/network/80-vcan0.network",
             "/etc/modules-load.d/otsm-vcan.conf", "/etc/otsm/axis0.yaml", "/etc/otsm/plant.yaml")}
         res["lsmod"] = sorted(line.split()[0] for line in
@@ -425,6 +427,11 @@ class Checks:
                 props = show(unit)
             res[unit] = {"start": started, "props": props,
                          "sched": self._sched(int(props.get("MainPID") or 0))}
+        # Pulled in by both RT units (Wants=); skipped by its condition where the kernel has
+        # no PM QoS device (this guest), never failed.
+        res[PM_QOS] = {"props": show(PM_QOS, ["LoadState", "ActiveState", "Result",
+                                              "ConditionResult"]),
+                       "device": os.path.exists("/dev/cpu_dma_latency")}
         return res
 
     @staticmethod
