@@ -9,6 +9,11 @@ answered in turn, A/B/A/B for ``--rounds`` rounds of ``--seconds`` each, by
   stall under host load must not latch FEEDBACK_TIMEOUT and put it on its safe-command path);
 * ``c``: ``benchmarks/floor_echo.c``, compiled here with ``cc``: a raw AF_CAN socket that answers
   each Encoder frame with a precomputed ForceCommand (one read, one write);
+* ``cshaped``: the same C program with ``--shape controller``: the system calls the lean path
+  makes per wake-up (``poll``, one ``recvmmsg`` drain with kernel stamps, a clock read, the
+  ``write``, a clock read after it) and no computation. ``controller/cshaped`` is what the
+  Python work itself costs; ``cshaped/c`` is what the controller's obligations (freshness from a
+  clock read, answering only the newest frame) cost in system calls on this kernel;
 * ``python``: the same in Python (``socket.AF_CAN``, ``recv_into`` a preallocated buffer, the same
   precomputed frames);
 * ``cangw``: the kernel's CAN gateway (can-utils ``cangw``) rewriting each Encoder frame on vcan0
@@ -92,9 +97,9 @@ C_SOURCE = ROOT / "benchmarks" / "floor_echo.c"
 CONTROLLER_YAML = ROOT / "config" / "controller.yaml"
 PLANT_YAML = ROOT / "config" / "plant.yaml"
 
-RESPONDERS = ("controller", "c", "python", "cangw")
-LABELS = {"controller": "otsm-controller", "c": "C echo", "python": "Python echo",
-          "cangw": "kernel cangw"}
+RESPONDERS = ("controller", "c", "cshaped", "python", "cangw")
+LABELS = {"controller": "otsm-controller", "c": "C echo", "cshaped": "C, controller's syscalls",
+          "python": "Python echo", "cangw": "kernel cangw"}
 RESPONDER_PRIORITY = 82
 CAPTURE_PRIORITY = 81
 #: The controller's feedback watchdog for the run (periods, 1 s at 1 kHz): a stall of the guest
@@ -280,7 +285,11 @@ def pool(phases: Sequence[dict[str, Any]], samples: Sequence[Sequence[float]]) -
             by_name.setdefault(ph["responder"], []).extend(lat)
     pooled = {name: summary(v) for name, v in by_name.items()}
     ratios = {f"{name}/c": {k: ratio(pooled[name], pooled["c"], k) for k in ("p50", "p99")}
-              for name in ("controller", "python", "cangw") if name in pooled and "c" in pooled}
+              for name in ("controller", "cshaped", "python", "cangw")
+              if name in pooled and "c" in pooled}
+    if "controller" in pooled and "cshaped" in pooled:
+        ratios["controller/cshaped"] = {k: ratio(pooled["controller"], pooled["cshaped"], k)
+                                        for k in ("p50", "p99")}
     return {"turns": turns, "pooled": pooled, "ratios": ratios}
 
 
@@ -441,10 +450,11 @@ def _responder_argv(run: Run, name: str) -> list[str]:
                 "--interface", "socketcan", "--channel", a.channel, "--auto-enable",
                 "--set", f"realtime.priority={prio}",
                 "--set", f"watchdog.feedback_timeout_periods={FEEDBACK_TIMEOUT_PERIODS}"]
-    if name == "c":
+    if name in ("c", "cshaped"):
         assert run.echo_exe is not None
         return [str(run.echo_exe), "--table", str(run.table_path), "--iface", a.channel,
-                "--id", hex(run.enc_id), "--prio", prio]
+                "--id", hex(run.enc_id), "--prio", prio,
+                "--shape", "controller" if name == "cshaped" else "echo"]
     if name == "python":
         return [sys.executable, str(Path(__file__).resolve()), "--py-echo", "--table",
                 str(run.table_path), "--channel", a.channel, "--node", str(run.node_id),
@@ -544,11 +554,12 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     table_path.write_bytes(echo_table(pcfg.node_id))
     skipped: dict[str, str] = {}
     echo_exe = None
-    if "c" in args.responders:
+    if "c" in args.responders or "cshaped" in args.responders:
         try:
             echo_exe = _compile_echo(workdir)
         except RuntimeError as exc:
-            skipped["c"] = str(exc)
+            for name in ("c", "cshaped"):
+                skipped[name] = str(exc)
     if "cangw" in args.responders:
         if shutil.which("cangw") is None:
             skipped["cangw"] = "cangw not found (apt-get install can-utils)"
@@ -657,7 +668,7 @@ def _format_pool(title: str, pooled: dict[str, Any], ratios: dict[str, Any]) -> 
     for name, s in pooled.items():
         lines.append(f"    {LABELS[name]:<26} {s['n']:>6} "
                      + " ".join(f"{_fmt(s[k]):>8}" for k in ("p50", "p99", "p999", "max")))
-    for key in ("controller/c", "python/c", "cangw/c"):
+    for key in ("controller/c", "cshaped/c", "controller/cshaped", "python/c", "cangw/c"):
         if key in ratios:
             a, b = key.split("/")
             lines.append(f"    ratio {LABELS[a]} / {LABELS[b]}: p50 {_fmt(ratios[key]['p50'])}x,"

@@ -8,7 +8,14 @@
  * file: 256 struct can_frame, index (own alive counter << 4) | (answered Encoder counter). This
  * program never computes a CRC, so the wire format keeps one definition.
  *
- *   floor_echo --table FILE (--iface NAME --id ENCODER_ID | --fd N) [--prio P]
+ *   floor_echo --table FILE (--iface NAME --id ENCODER_ID | --fd N) [--prio P] [--shape S]
+ *
+ * --shape echo (default): one blocking read, one write -- the cheapest answer there is.
+ * --shape controller: the system calls otsm_rt.lean makes per wake-up and nothing else -- poll
+ * with a timeout, one non-blocking recvmmsg draining the queue with SO_TIMESTAMPNS stamps, one
+ * clock_gettime (the freshness check's "now"), write of the answer to the newest frame, and the
+ * clock read after it (the reaction-latency sample). The floor of a responder with the
+ * controller's obligations: the bench's controller/C-shaped ratio is what Python itself costs.
  *
  * --iface/--id: a CAN_RAW socket bound to NAME with a kernel filter passing exactly the standard
  * data frame ENCODER_ID (hex or decimal). --fd N: use the inherited descriptor N instead (a
@@ -26,9 +33,13 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <poll.h>
 #include <sys/mman.h>
 #include <sys/socket.h>
+#include <time.h>
 #include <unistd.h>
+
+#define DRAIN 64
 
 #define TABLE_LEN 256
 
@@ -72,9 +83,60 @@ static int open_can(const char *iface, canid_t id)
     return s;
 }
 
+/* The lean path's system calls: poll, recvmmsg (drain, stamps), clock_gettime, write, clock. */
+static int controller_shaped(int fd)
+{
+    static struct can_frame rx[DRAIN];
+    static char ctl[DRAIN][64];
+    struct iovec iov[DRAIN];
+    struct mmsghdr mm[DRAIN];
+    int one = 1;
+    if (setsockopt(fd, SOL_SOCKET, SO_TIMESTAMPNS, &one, sizeof(one)) < 0)
+        return die("SO_TIMESTAMPNS");
+    memset(mm, 0, sizeof(mm));
+    for (int i = 0; i < DRAIN; i++) {
+        iov[i].iov_base = &rx[i];
+        iov[i].iov_len = sizeof(rx[i]);
+        mm[i].msg_hdr.msg_iov = &iov[i];
+        mm[i].msg_hdr.msg_iovlen = 1;
+        mm[i].msg_hdr.msg_control = ctl[i];
+    }
+    struct pollfd pfd = {.fd = fd, .events = POLLIN};
+    struct timespec now;
+    unsigned counter = 0;
+    for (;;) {
+        int r = poll(&pfd, 1, 10); /* the controller's timeout: its next deadline */
+        if (r < 0) {
+            if (errno == EINTR)
+                continue;
+            return die("poll");
+        }
+        if (r == 0)
+            continue;
+        for (int i = 0; i < DRAIN; i++)
+            mm[i].msg_hdr.msg_controllen = sizeof(ctl[i]);
+        int n = recvmmsg(fd, mm, DRAIN, MSG_DONTWAIT, NULL);
+        if (n < 0) {
+            if (errno == EAGAIN || errno == EINTR)
+                continue;
+            return die("recvmmsg");
+        }
+        if (n == 0 || mm[0].msg_len == 0)
+            return 0;
+        clock_gettime(CLOCK_MONOTONIC, &now);
+        const struct can_frame *last = &rx[n - 1];
+        if (mm[n - 1].msg_len != sizeof(*last))
+            continue;
+        const struct can_frame *tx = &table[(counter << 4) | (last->data[1] & 0x0F)];
+        if (write(fd, tx, sizeof(*tx)) == (ssize_t)sizeof(*tx))
+            counter = (counter + 1) & 0x0F;
+        clock_gettime(CLOCK_MONOTONIC, &now);
+    }
+}
+
 int main(int argc, char **argv)
 {
-    const char *path = NULL, *iface = NULL;
+    const char *path = NULL, *iface = NULL, *shape = "echo";
     long id = -1, prio = 0;
     int fd = -1;
     for (int i = 1; i + 1 < argc; i += 2) {
@@ -88,12 +150,15 @@ int main(int argc, char **argv)
             fd = atoi(argv[i + 1]);
         else if (!strcmp(argv[i], "--prio"))
             prio = strtol(argv[i + 1], NULL, 0);
+        else if (!strcmp(argv[i], "--shape"))
+            shape = argv[i + 1];
         else
             break;
     }
-    if (path == NULL || (fd < 0 && (iface == NULL || id < 0 || id > CAN_SFF_MASK))) {
+    if (path == NULL || (fd < 0 && (iface == NULL || id < 0 || id > CAN_SFF_MASK)) ||
+        (strcmp(shape, "echo") && strcmp(shape, "controller"))) {
         fprintf(stderr, "usage: floor_echo --table FILE (--iface NAME --id ENCODER_ID | --fd N)"
-                        " [--prio P]\n");
+                        " [--prio P] [--shape echo|controller]\n");
         return 2;
     }
     if (load_table(path))
@@ -109,6 +174,8 @@ int main(int argc, char **argv)
     }
     printf("ready\n");
     fflush(stdout);
+    if (!strcmp(shape, "controller"))
+        return controller_shaped(fd);
 
     struct can_frame rx;
     unsigned counter = 0;

@@ -3,12 +3,15 @@ pairing and the percentiles. Nothing here is timed; the figures come from the be
 
 from __future__ import annotations
 
+import contextlib
 import shutil
+import signal
 import socket
 import struct
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -84,8 +87,11 @@ def test_python_echo_answers_with_the_precomputed_frames():
     assert not th.is_alive()
 
 
-@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
-def test_c_echo_compiles_warning_free_and_answers_with_the_table(tmp_path):
+@contextlib.contextmanager
+def _c_echo(tmp_path: Path, *extra: str) -> Iterator[tuple[subprocess.Popen, socket.socket]]:
+    """floor_echo.c compiled warning-free (-Wall -Wextra -Werror) and started on a socketpair
+    (--fd) with the codec's table: it, ready, and our end; at the end, end of input must make
+    it exit 0."""
     exe = tmp_path / "floor_echo"
     cc = subprocess.run(["cc", "-O2", "-Wall", "-Wextra", "-Werror", "-o", str(exe),
                          str(floor.C_SOURCE)], capture_output=True, text=True, check=False)
@@ -94,13 +100,13 @@ def test_c_echo_compiles_warning_free_and_answers_with_the_table(tmp_path):
     table.write_bytes(floor.echo_table(0))
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     ours.settimeout(IO_TIMEOUT_S)
-    proc = subprocess.Popen([str(exe), "--table", str(table), "--fd", str(theirs.fileno())],
-                            pass_fds=(theirs.fileno(),), stdout=subprocess.PIPE,
+    proc = subprocess.Popen([str(exe), "--table", str(table), "--fd", str(theirs.fileno()),
+                             *extra], pass_fds=(theirs.fileno(),), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     theirs.close()
     try:
         assert proc.stdout.readline().strip() == "ready"
-        _check_answers(ours.send, lambda: ours.recv(64))
+        yield proc, ours
         ours.shutdown(socket.SHUT_WR)
         assert proc.wait(IO_TIMEOUT_S) == 0, proc.stderr.read()
     finally:
@@ -108,6 +114,42 @@ def test_c_echo_compiles_warning_free_and_answers_with_the_table(tmp_path):
             proc.kill()
             proc.wait()
         ours.close()
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_c_echo_compiles_warning_free_and_answers_with_the_table(tmp_path):
+    with _c_echo(tmp_path) as (_proc, ours):
+        _check_answers(ours.send, lambda: ours.recv(64))
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_c_echo_shaped_like_the_controller_answers_only_the_newest_of_a_queue(tmp_path):
+    """--shape controller: poll, one recvmmsg drain, clock reads, write: each answer is the
+    table's, and of frames queued together only the newest is answered (as the controller)."""
+    with _c_echo(tmp_path, "--shape", "controller") as (proc, ours):
+        _check_answers(ours.send, lambda: ours.recv(64))
+        proc.send_signal(signal.SIGSTOP)  # the next frames queue up
+        for enc in (3, 4, 5):
+            ours.send(_encoder_frame(enc))
+        proc.send_signal(signal.SIGCONT)
+        msg = _message(ours.recv(64))
+        assert bytes(msg.data) == bytes(codec.encode(ForceCommand(
+            force=0.0, answers=5, counter=40 % 16), 0).data)
+        ours.settimeout(0.2)
+        with pytest.raises(TimeoutError):
+            ours.recv(64)  # the two older frames were drained, not answered
+        ours.settimeout(IO_TIMEOUT_S)
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_c_echo_refuses_an_unknown_shape(tmp_path):
+    exe = tmp_path / "floor_echo"
+    subprocess.run(["cc", "-O2", "-o", str(exe), str(floor.C_SOURCE)], check=True)
+    table = tmp_path / "frames.bin"
+    table.write_bytes(floor.echo_table(0))
+    proc = subprocess.run([str(exe), "--table", str(table), "--fd", "0", "--shape", "fast"],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 2 and "--shape echo|controller" in proc.stderr
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
