@@ -10,7 +10,10 @@ Where the kernel has no CAN (errno 97 here) the lean SocketCAN path still runs u
 * ``controller``: the real daemon, ``otsm-controller --auto-enable`` with the shipped
   config but for ``realtime.priority`` (81, above the plant, as in bench_floor.py);
 * ``generic``: the same daemon with ``--no-lean`` (python-can's ``recv``/``send``);
-* ``c``: ``benchmarks/floor_echo.c --fd N``: one ``read``, one ``write`` of a precomputed frame.
+* ``c``: ``benchmarks/floor_echo.c --fd N``: one ``read``, one ``write`` of a precomputed frame;
+* ``cshaped``: the same with ``--shape controller``: the lean path's system calls (``poll``,
+  ``recvmmsg``, two clock reads, ``write``) and no computation -- controller/cshaped is what
+  the Python work costs.
 
 Figures per responder (µs; never asserted):
 
@@ -59,9 +62,10 @@ from otsm_rt import codec  # noqa: E402
 from otsm_rt.clock import MonotonicClock, PeriodicScheduler  # noqa: E402
 from otsm_rt.codec import MsgType  # noqa: E402
 
-RESPONDERS = ("controller", "generic", "c")
+RESPONDERS = ("controller", "generic", "c", "cshaped")
 LABELS = {"controller": "otsm-controller (lean)", "generic": "otsm-controller --no-lean",
-          "c": "C echo"}
+          "c": "C echo", "cshaped": "C, controller's syscalls"}
+ECHOES = ("c", "cshaped")
 CONTROLLER_YAML = ROOT / "config" / "controller.yaml"
 PLANT_PRIORITY = 80
 RESPONDER_PRIORITY = 81
@@ -100,7 +104,8 @@ def _argv(name: str, fd: int, exe: Path | None, table: Path, pm_qos: str) -> lis
             argv += ["--set", "realtime.cpu_dma_latency_us=null"]
         return argv + (["--no-lean"] if name == "generic" else [])
     assert exe is not None
-    return [str(exe), "--table", str(table), "--fd", str(fd), "--prio", prio]
+    return [str(exe), "--table", str(table), "--fd", str(fd), "--prio", prio,
+            "--shape", "controller" if name == "cshaped" else "echo"]
 
 
 class Plant:
@@ -209,7 +214,7 @@ def turn(name: str, rnd: int, args: argparse.Namespace, exe: Path | None, table:
         r = plant.run(args.seconds, True)
         cpu1, t1 = _cpu_ns(proc.pid), time.monotonic()
     finally:
-        if name == "c":
+        if name in ECHOES:
             ours.close()  # end of input: the echo exits 0
         else:
             # Stop the daemon while the plant still ticks: a plant that went quiet first would
@@ -223,7 +228,7 @@ def turn(name: str, rnd: int, args: argparse.Namespace, exe: Path | None, table:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-        if name != "c":
+        if name not in ECHOES:
             ours.close()
     info["rc"] = proc.returncode
     info |= {k: r[k] for k in ("unanswered", "other_frames", "ticks", "missed_periods")}
@@ -231,7 +236,7 @@ def turn(name: str, rnd: int, args: argparse.Namespace, exe: Path | None, table:
     info["samples"] = r["latency_us"]
     if cpu0 is not None and cpu1 is not None:
         info["cpu_percent"] = round(100 * (cpu1 - cpu0) / 1e9 / (t1 - t0), 2)
-    if name != "c":
+    if name not in ECHOES:
         st = last_event(log_path, "stats")
         run_ev = last_event(log_path, "running")
         rt_ev = last_event(log_path, "realtime")
@@ -261,12 +266,14 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     for n in names:
         if n not in RESPONDERS:
             raise SystemExit(f"bench_hotpath: unknown responder {n!r} (have {', '.join(RESPONDERS)})")
-    if "c" in names:
+    if set(names) & set(ECHOES):
         try:
             exe = _compile_echo(work)
         except RuntimeError as exc:
-            skipped["c"] = str(exc)
-            names.remove("c")
+            for n in ECHOES:
+                if n in names:
+                    skipped[n] = str(exc)
+                    names.remove(n)
     qos_fd, qos = (None, "off (nobody holds it)")
     if args.pm_qos == "bench":
         qos_fd, qos = _hold_pm_qos()
@@ -296,10 +303,12 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
                      "unanswered": sum(t["unanswered"] for t in mine)}
     ratios: dict[str, Any] = {}
     for n in names:
-        if n != "c" and "c" in pooled:
-            a, b = pooled[n]["latency_us"], pooled["c"]["latency_us"]
-            ratios[n] = {k: (round(a[k] / b[k], 2) if a.get(k) and b.get(k) else None)
-                         for k in ("p50", "p99")}
+        for base in ECHOES:
+            if n != base and n != "c" and base in pooled:
+                a, b = pooled[n]["latency_us"], pooled[base]["latency_us"]
+                ratios[f"{n}/{base}"] = {
+                    k: (round(a[k] / b[k], 2) if a.get(k) and b.get(k) else None)
+                    for k in ("p50", "p99")}
     for t in turns:
         t.pop("samples", None)
     return {"machine": {"machine": "host (no CAN: AF_UNIX socketpair)", "node": platform.node(),
@@ -307,7 +316,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
                         "python": platform.python_version()},
             "pm_qos": qos, "plant": plant_sched, "responder_priority": RESPONDER_PRIORITY,
             "rounds": args.rounds, "seconds": args.seconds, "turns": turns, "pooled": pooled,
-            "ratio_to_c": ratios, "skipped": skipped}
+            "ratios": ratios, "skipped": skipped}
 
 
 def _f(v: Any) -> str:
@@ -341,8 +350,9 @@ def format_report(r: dict[str, Any]) -> str:
         out.append(f"    {LABELS[n]:<28} p50 {_f(lat['p50'])}  p99 {_f(lat['p99'])}  "
                    f"p99.9 {_f(lat['p999'])}  max {_f(lat['max'])}  CPU "
                    f"{'-' if cpu is None else f'{cpu[0]}-{cpu[1]} %'}")
-    for n, q in r["ratio_to_c"].items():
-        out.append(f"    ratio {LABELS[n]} / C echo: p50 {q['p50']}x, p99 {q['p99']}x")
+    for key, q in r["ratios"].items():
+        a, b = key.split("/")
+        out.append(f"    ratio {LABELS[a]} / {LABELS[b]}: p50 {q['p50']}x, p99 {q['p99']}x")
     for n, why in r["skipped"].items():
         out.append(f"  skipped {n}: {why}")
     return "\n".join(out)

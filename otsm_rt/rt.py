@@ -578,10 +578,10 @@ def setup_realtime(cfg: Any, log: logging.Logger | logging.LoggerAdapter | None 
 
 
 def _hold_dma_latency(sys_: System, us: int, report: RealtimeReport, warn: Any) -> None:
-    """Why: measured on the host (issue 14), an idle vCPU leaving its halt state doubles the
-    controller's answer time (wake-up p50 63 -> 18 us, its own path 37 -> 15 us with 0 held),
-    because the caches are cold after each 1 ms nap. cyclictest does the same by default. The
-    cost is power: the CPU polls instead of halting while the daemon runs."""
+    """Why: measured on the host (issue 14, benchmarks/bench_hotpath.py), an idle vCPU leaving
+    its halt state triples the controller's answer time (p50 73 -> 25 us, CPU 6.4-8.0 -> 2.7-3.3 %
+    with 0 held), because the caches are cold after each 1 ms nap. cyclictest does the same by
+    default. The cost is power: the CPU polls instead of halting while the daemon runs."""
     driver = sys_.cpuidle_driver()
     try:
         fd = sys_.hold_cpu_dma_latency(us)

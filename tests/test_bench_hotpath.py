@@ -29,7 +29,7 @@ def test_every_responder_answers_and_the_daemon_says_which_path_it_ran():
     r = json.loads(proc.stdout)
     assert proc.returncode == 0, ([t.get("error") for t in r["turns"]], proc.stderr[-2000:])
     by = {t["responder"]: t for t in r["turns"]}
-    assert set(by) == {"controller", "generic", "c"}
+    assert set(by) == {"controller", "generic", "c", "cshaped"}
     for name, t in by.items():
         assert t["latency_us"]["n"] > 0.5 * t["ticks"], (name, t)
         assert t["latency_us"]["p50"] > 0
@@ -37,7 +37,7 @@ def test_every_responder_answers_and_the_daemon_says_which_path_it_ran():
     assert by["controller"]["daemon"]["path"] == "lean"
     assert by["generic"]["daemon"]["path"] == "generic"
     assert by["controller"]["daemon"]["faults"] == "none"
-    assert set(r["ratio_to_c"]) == {"controller", "generic"}
+    assert {"controller/c", "generic/c", "controller/cshaped", "cshaped/c"} <= set(r["ratios"])
     assert "socketpair" in r["machine"]["machine"]
 
 
