@@ -175,6 +175,7 @@ realtime:
   # never sleeps in an idle state slower to leave (0: it polls instead of halting, as cyclictest
   # does). Measured on a 2-vCPU VM host (issue 14): with 0 held the answer takes p50 25 us at
   # 2.7-3.3 % CPU instead of 73 us at 6.4-8.0 %, because an idle CPU wakes with cold caches. The cost is
-  # power. null leaves it alone. Needs root, or the unit's DeviceAllow= (the shipped units);
-  # a kernel without cpuidle has nothing to hold (reported as no-cpuidle, no warning).
+  # power. null leaves it alone. Needs root: the shipped units (a DynamicUser) set it to null
+  # and otsm-cpu-latency.service holds it for them. A kernel without cpuidle has nothing to hold
+  # (reported as no-cpuidle, no warning).
   cpu_dma_latency_us: 0

@@ -592,12 +592,15 @@ def _hold_dma_latency(sys_: System, us: int, report: RealtimeReport, warn: Any) 
         report.cpu_dma_latency = "failed"
         if exc.errno == errno.ENOENT:
             hint = (f"ENOENT: no {CPU_DMA_LATENCY} although cpuidle driver {driver!r} is in use: "
-                    "under systemd PrivateDevices=yes, add BindPaths=-/dev/cpu_dma_latency and "
-                    "DeviceAllow=/dev/cpu_dma_latency w (the shipped units do)")
+                    "systemd's PrivateDevices=yes hides it. The shipped units leave PM QoS to "
+                    "otsm-cpu-latency.service (and set realtime.cpu_dma_latency_us=null); a unit "
+                    "of your own needs root, BindPaths=/dev/cpu_dma_latency and "
+                    "DeviceAllow=/dev/cpu_dma_latency w")
         elif exc.errno in (errno.EACCES, errno.EPERM):
-            hint = (f"{_errname(exc)}: {CPU_DMA_LATENCY} is writable by root only (or a unit's "
-                    "DeviceAllow=/dev/cpu_dma_latency w); the CPU may enter deep idle states "
-                    "between frames")
+            hint = (f"{_errname(exc)}: {CPU_DMA_LATENCY} is root's (mode 0600): run as root, or "
+                    "let otsm-cpu-latency.service (root) hold it and set "
+                    "realtime.cpu_dma_latency_us=null; until then the CPU may enter deep idle "
+                    "states between frames")
         else:
             hint = f"{_errname(exc)}: {exc.strerror or exc}"
         warn("cpu_dma_latency", hint, want_us=us, error=_errname(exc))

@@ -513,8 +513,8 @@ def test_cpu_dma_latency_without_cpuidle_is_nothing_to_hold(tmp_path, monkeypatc
 
 
 @pytest.mark.parametrize("err, needle", [
-    (FileNotFoundError(errno.ENOENT, "No such file"), "BindPaths=-/dev/cpu_dma_latency"),
-    (PermissionError(errno.EACCES, "Permission denied"), "DeviceAllow=/dev/cpu_dma_latency w"),
+    (FileNotFoundError(errno.ENOENT, "No such file"), "PrivateDevices=yes hides it"),
+    (PermissionError(errno.EACCES, "Permission denied"), "otsm-cpu-latency.service"),
 ])
 def test_cpu_dma_latency_refused_warns_with_the_fix(tmp_path, monkeypatch, err, needle):
     """A cpuidle driver in use but no device (PrivateDevices=yes) or no permission: a warning
