@@ -182,6 +182,26 @@ def test_bus_view_decodes_each_frame_into_its_axis():
     assert other["state"] is None and other["position"] == -2.0 and other["x1"] is None
 
 
+def test_x1_follows_the_set_point_ramp_while_active_and_holds_while_safe():
+    """Setpoint (0.5, v = 0.1): x_ref runs from the first active command (the controller's
+    ramp, rebuilt from the frames) and stops where the last active command left it."""
+    v = BusView()
+    t0 = 50.0
+    _feed(v, Setpoint(0.5, 0.1, 0), NODE, t0)
+    _feed(v, Encoder(0.5, 0.0, 0, 0), NODE, t0 + 0.001)
+    assert v.axes[NODE].x1 == pytest.approx(0.0)  # held at p until the axis runs
+    _feed(v, ForceCommand(-1.0, 0, False, False, 0), NODE, t0 + 0.0012)  # ACTIVE from here
+    for k in range(1, 11):  # 1 s of active answers, one per 0.1 s
+        t = t0 + 0.001 + 0.1 * k
+        _feed(v, Encoder(0.5, 0.1, 0, k % 16), NODE, t)
+        _feed(v, ForceCommand(0.0, k % 16, False, False, k % 16), NODE, t + 0.0002)
+    # the last Encoder frame is 1.0 s after the ramp started: x_ref = 0.5 + 0.1 * 1.0
+    assert v.axes[NODE].x1 == pytest.approx(0.5 - 0.6, abs=1e-9)
+    _feed(v, ForceCommand(0.0, 10, True, False, 11), NODE, t0 + 1.2)  # DISABLE: safe commands
+    _feed(v, Encoder(0.6, 0.0, 0, 11), NODE, t0 + 2.0)
+    assert v.axes[NODE].x1 == pytest.approx(0.0, abs=1e-9)  # halted at 0.6, not still moving
+
+
 def test_command_done_is_the_controllers_lifecycle():
     def st(state, faults=0):
         return ControllerStatus(state, faults, 0, state != State.ACTIVE, 0, 0)

@@ -126,6 +126,21 @@ def test_follower_runs_from_the_first_active_answer_and_halts_on_any_safe_comman
     assert f.at(T0_NS + 500 * MS) == pytest.approx(V * 0.099)  # halted at the last active frame
 
 
+def test_pairing_is_first_answer_only_and_says_why_not() -> None:
+    """The one pairing rule (recorder and report): each Encoder frame pairs with its first
+    answer; a later one repeats, one before any such frame is unanswered, and a command the
+    receive gate drops for its sequence pairs with nothing."""
+    f = ReferenceFollower()
+    assert f.pair(5, 1_000) == (None, "unanswered")
+    f.encoder(5, 2_000)
+    assert f.pair(5, 1_500) == (None, "unanswered")  # the frame came after the command
+    assert f.pair(5, 3_000, accepted=False) == (None, "repeated")
+    assert f.pair(5, 3_100) == (2_000, "paired")
+    assert f.pair(5, 3_200) == (None, "repeated")
+    f.encoder(5, 4_000)  # the counter comes round again: a new frame to answer
+    assert f.command(5, False, 4_100) == 4_000
+
+
 def test_follower_applies_the_controllers_limits_to_set_points() -> None:
     f = ReferenceFollower(0.0, 0.0, LimitsConfig(position_max=1.0))
     assert not f.setpoint(1.5, 0.0, T0_NS)

@@ -52,6 +52,7 @@ from otsm_rt.codec import (
 )
 from otsm_rt.regime import Regime
 from otsm_rt.stats import Ring
+from otsm_tools.trace.reference import ReferenceFollower
 
 __all__ = [
     "AxisView",
@@ -144,11 +145,17 @@ class AxisView:
     injected: dict[FaultKind, int] = field(default_factory=dict)
     frames: int = 0
     last_t: float = math.nan
+    #: The set-point ramp rebuilt from the frames seen (otsm_tools.trace.reference, the same
+    #: model the recorder and the plots use); None until a Setpoint frame was seen here.
+    follower: ReferenceFollower | None = field(default=None, repr=False)
 
     def feed(self, frame: Any, t: float) -> None:
         """One decoded frame of this axis, received at *t*."""
         self.frames += 1
         self.last_t = t
+        fol = self.follower
+        if fol is not None or isinstance(frame, Setpoint):
+            self._follow(frame, round(t * 1e9))
         if isinstance(frame, ControllerStatus):
             if self.status is not None:
                 self.status_interval = t - self.status_t
@@ -172,17 +179,31 @@ class AxisView:
         elif isinstance(frame, EmulatorFaults):
             self.injected[FaultKind(frame.kind)] = frame.count
 
+    def _follow(self, frame: Any, t_ns: int) -> None:
+        if isinstance(frame, Setpoint):
+            if self.follower is None:
+                self.follower = ReferenceFollower(frame.position, frame.velocity)
+            self.follower.setpoint(frame.position, frame.velocity, t_ns)
+        elif self.follower is not None:
+            if isinstance(frame, Encoder):
+                self.follower.encoder(frame.counter, t_ns)
+            elif isinstance(frame, ForceCommand):
+                self.follower.command(frame.answers, frame.safe, t_ns)
+
     @property
     def state(self) -> State | None:
         return State(self.status.state) if self.status is not None else None
 
     @property
     def x1(self) -> float | None:
-        """position - set point, when both were seen (the controller's start set point is not
-        on the bus: only a Setpoint frame seen here counts)."""
-        if self.encoder is None or self.setpoint is None:
+        """``x - x_ref(t)`` of the last Encoder frame, when a Setpoint was seen: the reference
+        is the controller's ramp (``x_ref`` moves at the set point's velocity while ACTIVE),
+        rebuilt from the Setpoint, Encoder and ForceCommand frames seen here. The controller's
+        start set point is not on the bus, nor a ramp that started before this tool did."""
+        if self.encoder is None or self.follower is None:
             return None
-        return self.encoder.position - self.setpoint.position
+        return self.follower.error(self.encoder.position, self.encoder.velocity,
+                                   round(self.encoder_t * 1e9))[0]
 
     def latency_p99(self) -> float | None:
         if not len(self.latency_us):

@@ -1,7 +1,7 @@
 """``otsm-ctl watch``: every axis on the bus, one row each, refreshed in place (Ctrl-C quits).
 
-Columns: state and faults, regime, x1 (position - the last Setpoint seen; ``-`` before one was
-seen), u (the last ForceCommand force), p99 of ControllerStatus.latency_us, rejected frames
+Columns: state and faults, regime, x1 (``x - x_ref(t)``, the set point's ramp rebuilt from the
+frames as the recorder does; ``-`` before a Setpoint was seen), u (the last ForceCommand force), p99 of ControllerStatus.latency_us, rejected frames
 (ControllerStatus.rejected_total), the emulator's state when there is one, and how long ago the
 axis' last frame came. ``--once`` listens for ``--listen`` seconds, prints one table and exits
 (scripts, tests, a terminal that is not one).

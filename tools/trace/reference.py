@@ -94,16 +94,33 @@ class ReferenceFollower:
         self._enc_ns[counter] = t_ns
         self._open[counter] = True
 
+    def pair(self, answers: int, t_ns: int, accepted: bool = True) -> tuple[int | None, str]:
+        """Pair a ForceCommand received at *t_ns* with the Encoder frame it answers -- the one
+        place that rule lives (the recorder and ``otsm-trace report`` use it): ``(that frame's
+        receive time, "paired")`` for its first answer; ``(None, "unanswered")`` when no such
+        frame came before it; ``(None, "repeated")`` when the frame was answered already (a
+        timed safe command repeats an old ``answers``) or the command is one a receiver drops
+        for its sequence (*accepted* False)."""
+        if not accepted:
+            return None, "repeated"
+        t_enc = self._enc_ns[answers]
+        if t_enc is None or t_enc > t_ns:
+            return None, "unanswered"
+        if not self._open[answers]:
+            return None, "repeated"
+        self._open[answers] = False
+        return t_enc, "paired"
+
     def command(self, answers: int, safe: bool, t_ns: int, paired: bool = True) -> int | None:
         """A decoded ForceCommand received at *t_ns*. Returns the receive time of the Encoder
-        frame it is the first answer to, else None. *paired* False (a command the receive gate
-        drops for its sequence): it still tells the controller's state, but pairs with nothing.
+        frame it is the first answer to, else None (:meth:`pair`). *paired* False (a command
+        the receive gate drops for its sequence): it still tells the controller's state, but
+        pairs with nothing.
         """
         t_enc = self._enc_ns[answers]
         if t_enc is None or not self._open[answers] or t_enc > t_ns:
             t_enc = None
-        elif paired:
-            self._open[answers] = False
+        first = self.pair(answers, t_ns, paired)[0]
         ref = self.reference
         if safe:
             if ref.running:
@@ -114,4 +131,4 @@ class ReferenceFollower:
             used = t_ns if t_enc is None else t_enc
             self._used_ns = used
             ref.run(self._s(used))
-        return t_enc if paired else None
+        return first

@@ -51,6 +51,7 @@ from otsm_rt import codec
 from otsm_rt.codec import MsgType
 from otsm_tools.trace.frames import Gate, message_from_raw, recorded_sections
 from otsm_tools.trace.integrity import TOPIC_LOSS
+from otsm_tools.trace.reference import ReferenceFollower
 from otsm_tools.trace.schemas import TOPIC_RAW, TOPIC_SUFFIX, enum_name
 from otsm_tools.trace.source import NO_METADATA_NOTE, open_trace, trace_recording_state
 
@@ -82,8 +83,7 @@ class _Axis:
 
     def __init__(self, node: int) -> None:
         self.node = node
-        self.enc_t: list[int | None] = [None] * 16
-        self.enc_answered = [True] * 16
+        self.pairing = ReferenceFollower()  # only its pairing rule is used here
         self.enc_times: list[int] = []
         self.enc_counters: list[int] = []
         self.enc_after_loss: list[bool] = []  # a recorder loss lies before this frame
@@ -210,26 +210,21 @@ def report_dict(
             ax.enc_after_loss.append(ax.after_loss)
             ax.after_loss = False
             if accepted:  # a receiver drops a sequence reject: nothing can answer it
-                ax.enc_t[c] = t_ns
-                ax.enc_answered[c] = False
+                ax.pairing.encoder(c, t_ns)
         elif mt == MsgType.FORCE_COMMAND:
             ax.commands += 1
             if frame.safe:
                 ax.safe_commands += 1
             if frame.fault:
                 ax.fault_commands += 1
-            a = frame.answers
-            te = ax.enc_t[a]
-            if not accepted:
-                ax.repeated_answer += 1
-            elif te is None or te > t_ns:
-                ax.unanswered += 1
-            elif ax.enc_answered[a]:
-                ax.repeated_answer += 1
-            else:
-                ax.enc_answered[a] = True
+            te, how = ax.pairing.pair(frame.answers, t_ns, accepted)
+            if te is not None:
                 ax.lat_t.append(t_ns)
                 ax.lat_us.append((t_ns - te) / 1000.0)
+            elif how == "unanswered":
+                ax.unanswered += 1
+            else:
+                ax.repeated_answer += 1
         elif mt == MsgType.CONTROLLER_STATUS:
             st = {"state": enum_name(codec.State, int(frame.state)),
                   "faults": enum_name(codec.Fault, int(frame.faults)) or "none",
