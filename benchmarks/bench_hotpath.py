@@ -56,11 +56,13 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_floor import _compile_echo, echo_table, summary  # noqa: E402
+from bench_floor import _compile_echo, _sched_of, echo_table, ratio, summary  # noqa: E402
+from can.interfaces.socketcan.socketcan import build_can_frame  # noqa: E402
 
 from otsm_rt import codec  # noqa: E402
 from otsm_rt.clock import MonotonicClock, PeriodicScheduler  # noqa: E402
 from otsm_rt.codec import MsgType  # noqa: E402
+from otsm_rt.rt import System  # noqa: E402
 
 RESPONDERS = ("controller", "generic", "c", "cshaped")
 LABELS = {"controller": "otsm-controller (lean)", "generic": "otsm-controller --no-lean",
@@ -83,15 +85,6 @@ def _cpu_ns(pid: int) -> int | None:
         return int(Path(f"/proc/{pid}/schedstat").read_text().split()[0])
     except (OSError, ValueError, IndexError):
         return None
-
-
-def _sched(pid: int) -> str:
-    try:
-        pol = os.sched_getscheduler(pid)
-        prio = os.sched_getparam(pid).sched_priority
-    except OSError:
-        return "?"
-    return {os.SCHED_FIFO: f"FIFO {prio}", os.SCHED_OTHER: "OTHER"}.get(pol, f"{pol}/{prio}")
 
 
 def _argv(name: str, fd: int, exe: Path | None, table: Path, pm_qos: str) -> list[str]:
@@ -122,8 +115,8 @@ class Plant:
         self.gone = False
 
     def _frame(self, counter: int) -> bytes:
-        w = codec.encode(codec.Encoder(position=self.x, velocity=self.v, counter=counter), NODE)
-        return _HEAD.pack(w.arbitration_id, 8) + bytes(w.data)
+        return build_can_frame(codec.encode(
+            codec.Encoder(position=self.x, velocity=self.v, counter=counter), NODE))
 
     def run(self, seconds: float, record: bool) -> dict[str, Any]:
         """*seconds* of ticks; latencies (µs) of the answers when *record*."""
@@ -209,7 +202,7 @@ def turn(name: str, rnd: int, args: argparse.Namespace, exe: Path | None, table:
                                  f"{log_path.read_text(errors='replace')[-800:]}")
                 return info
         plant.run(args.warmup, False)
-        info["sched"] = _sched(proc.pid)
+        info["sched"] = _sched_of(proc.pid)
         cpu0, t0 = _cpu_ns(proc.pid), time.monotonic()
         r = plant.run(args.seconds, True)
         cpu1, t1 = _cpu_ns(proc.pid), time.monotonic()
@@ -249,8 +242,7 @@ def turn(name: str, rnd: int, args: argparse.Namespace, exe: Path | None, table:
 
 def _hold_pm_qos() -> tuple[int | None, str]:
     try:
-        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
-        os.write(fd, struct.pack("=i", 0))
+        fd = System().hold_cpu_dma_latency(0)
     except OSError as exc:
         return None, f"not held ({exc.strerror})"
     return fd, "held at 0 us by the bench"
@@ -306,9 +298,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
         for base in ECHOES:
             if n != base and n != "c" and base in pooled:
                 a, b = pooled[n]["latency_us"], pooled[base]["latency_us"]
-                ratios[f"{n}/{base}"] = {
-                    k: (round(a[k] / b[k], 2) if a.get(k) and b.get(k) else None)
-                    for k in ("p50", "p99")}
+                ratios[f"{n}/{base}"] = {k: ratio(a, b, k) for k in ("p50", "p99")}
     for t in turns:
         t.pop("samples", None)
     return {"machine": {"machine": "host (no CAN: AF_UNIX socketpair)", "node": platform.node(),

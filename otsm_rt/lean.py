@@ -191,7 +191,7 @@ class LeanPort:
         self.stamps = [0.0] * capacity
         self.capacity = capacity
         self._mm: Any = None
-        if _RECVMMSG is not None and mmsg and hasattr(sock, "fileno"):
+        if _RECVMMSG is not None and mmsg and self._poll is not None:
             self._setup_mmsg(sock.fileno())
         self.tx = bytearray(CAN_MTU)
         _TX_HEADER.pack_into(self.tx, 0, cmd_id, 8)
@@ -216,7 +216,10 @@ class LeanPort:
             h.control = ctl_base + i * _CTL_SIZE
             h.controllen = _CTL_SIZE
         self._mm_addr = ctypes.addressof(self._mm)
+        # Views made once: reading a ctypes sub-structure builds a new object each time, and
+        # the drain must not allocate per frame.
         self._hdrs = [self._mm[i] for i in range(cap)]
+        self._msghdrs = [m.hdr for m in self._hdrs]
 
     def _drain_mmsg(self) -> int:
         """One non-blocking ``recvmmsg``: every queued frame with its stamp (raises OSError)."""
@@ -230,19 +233,19 @@ class LeanPort:
             raise OSError(errno.ECONNRESET, "recvmmsg: end of stream, the peer closed it")
         ctl = self._ctl
         hdrs = self._hdrs
+        msghdrs = self._msghdrs
         sizes = self.sizes
         stamps = self.stamps
         for i in range(n):
-            m = hdrs[i]
-            size = m.len
+            size = hdrs[i].len
             if not size:  # end of stream: recvmmsg reports it as empty datagrams
                 for j in range(i, n):
-                    hdrs[j].hdr.controllen = _CTL_SIZE
+                    msghdrs[j].controllen = _CTL_SIZE
                 if i:
                     return i  # hand over what came first; the next drain reports the end
                 raise OSError(errno.ECONNRESET, "recvmmsg: end of stream, the peer closed it")
             sizes[i] = size
-            h = m.hdr
+            h = msghdrs[i]
             end = h.controllen
             h.controllen = _CTL_SIZE        # the kernel wrote the length it used
             base = i * _CTL_SIZE

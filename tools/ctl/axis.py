@@ -153,8 +153,7 @@ class AxisView:
         """One decoded frame of this axis, received at *t*."""
         self.frames += 1
         self.last_t = t
-        fol = self.follower
-        if fol is not None or isinstance(frame, Setpoint):
+        if self.follower is not None or isinstance(frame, Setpoint):
             self._follow(frame, round(t * 1e9))
         if isinstance(frame, ControllerStatus):
             if self.status is not None:
@@ -182,7 +181,7 @@ class AxisView:
     def _follow(self, frame: Any, t_ns: int) -> None:
         if isinstance(frame, Setpoint):
             if self.follower is None:
-                self.follower = ReferenceFollower(frame.position, frame.velocity)
+                self.follower = ReferenceFollower()
             self.follower.setpoint(frame.position, frame.velocity, t_ns)
         elif self.follower is not None:
             if isinstance(frame, Encoder):
