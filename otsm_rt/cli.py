@@ -88,6 +88,7 @@ class ControllerDaemon(Daemon):
                    send_failures=st["send_failures"], faults=st["faults"],
                    frames_sent=format_id_counts(self.core.sent_by_id),
                    superseded=st["superseded"], stale=st["stale"],
+                   late_answers=st["late_answers"],
                    stale_by_drive=st["stale_by_drive"], overruns=st["overruns"],
                    overrun_max_ms=st["overrun_max_ms"], feedback_link=st["feedback_link"],
                    host_link=st["host_link"], foreign_frames=st["foreign_frames"],

@@ -188,6 +188,10 @@ class ControllerCore:
         self._stale_run = 0
         self._drive_stale_run = 0
         self.superseded = 0             # valid Encoder frames a newer queued one replaced
+        # Answers that left older than max_feedback_age: the loop stalled after its freshness
+        # check, before the send (no check can close that window; the drive's own
+        # stale_command_periods refuses them on arrival). Measured on the send's clock read.
+        self.late_answers = 0
         self.overruns = 0
         self.overrun_max_ms = 0.0
         self.batches = 0
@@ -440,6 +444,11 @@ class ControllerCore:
                 us = lat * 1e6
                 self.latency_us.push(us)
                 self.last_latency_us = us
+                if lat > self.max_age:
+                    self.late_answers += 1
+                    self._event_limited("late_answer", t_wall, latency_ms=round(lat * 1e3, 3),
+                                        max_age_ms=round(self.max_age * 1e3, 3),
+                                        late_answers=self.late_answers)
             else:  # no usable receive timestamp (clock step, backend without timestamps)
                 self.latency_discarded += 1
 
@@ -526,6 +535,7 @@ class ControllerCore:
             "foreign_frames": self.foreign_frames,
             "send_failures": self.send_failures,
             "latency_discarded": self.latency_discarded,
+            "late_answers": self.late_answers,
             "latency_us": self.latency_us.summary(),
         }
 

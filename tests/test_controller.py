@@ -676,6 +676,22 @@ def test_latency_is_measured_from_the_receive_timestamp():
     rig.core.on_sent(cmd, 2000.0)
     assert rig.core.stats()["latency_us"]["count"] == 10
     assert rig.core.latency_discarded == 1
+    assert rig.core.late_answers == 0  # every answer above left within max_feedback_age
+
+
+def test_an_answer_sent_after_its_frame_grew_too_old_is_counted_and_logged(caplog):
+    """A stall between the freshness check and the send (measured in the UML guest: a whole-
+    guest stall of 50 ms there) lets one answer leave late: the send's clock read says so."""
+    rig = active_rig()
+    rig.tick()
+    msg = rig.encoder_msg(-0.5, 0.0)
+    msg.timestamp = 1000.0
+    [cmd] = rig.core.on_message(msg, rig.t)
+    with caplog.at_level("WARNING"):
+        rig.core.on_sent(cmd, 1000.0 + 0.050)
+    assert rig.core.late_answers == 1 and rig.core.stats()["late_answers"] == 1
+    assert any("event=late_answer" in r.getMessage() and "latency_ms=50.0" in r.getMessage()
+               for r in caplog.records)
 
 
 def test_stop_command_and_shutdown_end_with_the_safe_command():
