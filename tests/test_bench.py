@@ -280,6 +280,11 @@ def test_format_report_says_which_timeouts_were_relaxed() -> None:
     relaxed = {FEEDBACK_TIMEOUT_KEY: {"configured": 3.0, "used": 100.0, "why": "virtual bus"}}
     text = format_report(synthetic_report(bus="virtual", relaxed_timeouts=relaxed))
     assert f"{FEEDBACK_TIMEOUT_KEY} 3 -> 100 periods (virtual bus)" in text
+    # the age bound relaxed with it is named too
+    relaxed[FEEDBACK_TIMEOUT_KEY]["max_feedback_age_periods"] = 100.0
+    text = format_report(synthetic_report(bus="virtual", relaxed_timeouts=relaxed))
+    assert (f"{FEEDBACK_TIMEOUT_KEY} 3 -> 100 periods, max_feedback_age_periods -> 100 "
+            "(virtual bus)") in text
 
 
 def _fake_run(tmp_path: Path, controller_stats: str, plant_stats: str) -> dict:

@@ -842,8 +842,11 @@ def format_report(r: dict[str, Any]) -> str:
             lines.append(f"  {what + ' gaps':<18}{g['over_timeout']} longer than the {key} "
                          f"timeout {g['timeout_ms']:g} ms (max gap {g['max_gap_ms']:.1f} ms)")
     for key, v in (r.get("relaxed_timeouts") or {}).items():
-        lines.append(f"  relaxed timeout   {key} {v['configured']:g} -> {v['used']:g} periods "
-                     f"({v['why']})")
+        # the age bound that moves with each timeout is part of what changed: say it
+        also = "".join(f", {k} -> {v[k]:g}" for k in ("max_feedback_age_periods",
+                                                      "stale_command_periods") if k in v)
+        lines.append(f"  relaxed timeout   {key} {v['configured']:g} -> {v['used']:g} periods"
+                     f"{also} ({v['why']})")
     lines += _load_lines(r)
     for e in r.get("errors", []):
         lines.append(f"  ERROR: {e}")
