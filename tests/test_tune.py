@@ -121,6 +121,21 @@ def test_a_run_that_never_switches_is_refused():
         identify_run(r)
 
 
+def test_a_perturbation_resting_on_a_few_stretches_is_refused_with_the_count():
+    """A loaded UML guest broke the grid so that 2-3 stretches of 20 ms were left, which read as
+    "no perturbation" on a friction axis. A sample lost every 15 periods leaves no 20 ms stretch
+    but one clean 100 ms window (5 stretches): the mass is still read, the perturbation is not
+    guessed from 5."""
+    _, r = run_of("friction", 0.1)
+    x = wire(r.x1_meas + (r.x - r.x1), codec.POSITION_SCALE)
+    v = wire(r.x2_meas + (r.v - r.x2), codec.VELOCITY_SCALE)
+    clean = v[50:151].copy()
+    v[::15] = np.nan
+    v[50:151] = clean
+    with pytest.raises(IdentificationError, match=r"only 5 stretches of 20 ms .*at least 10"):
+        identify(r.t, x, v, r.u[:-1], force_bound=r.force_bound, period_s=r.dt)
+
+
 def test_applied_force_is_the_last_command_before_the_next_sample():
     enc = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 8.0]) * 1e-3
     cmd = np.array([0.3, 1.2, 1.9, 2.5]) * 1e-3  # two for interval 1, none for interval 3

@@ -20,6 +20,7 @@ import yaml
 from support.bench import CALM, REPO, RUN_TIMEOUT_S, report_of, run_bench
 
 from otsm_rt.config import load_scenario, to_dict
+from otsm_tools.tune import cli as tune_cli
 
 pytestmark = pytest.mark.vcan
 
@@ -28,15 +29,25 @@ DURATION = ("--duration", "2.5")
 BENCH = ("--bus", "socketcan", "--json", "--no-plot", "--no-rt", *DURATION, *CALM)
 
 
+#: Recordings tried for the first run. A loaded guest can stall the drive every few ms; otsm-tune
+#: then refuses the trace (exit EXIT_NOT_IDENTIFIED, too few clean stretches), rightly, and
+#: that says nothing about tuning: the run is recorded again, once.
+RECORDINGS = 2
+
+
 def test_tune_a_heavier_axis_and_run_the_written_config(tmp_path: Path) -> None:
-    first = run_bench("--scenario", "friction", "--set", f"plant.mass={PLANT_MASS}",
-                      "--out", str(tmp_path / "run1"), *BENCH)
-    r1 = report_of(first)
-    assert r1["settled"], first.stdout + first.stderr
     cfg = tmp_path / "axis0.yaml"
-    tune = subprocess.run([sys.executable, "-m", "otsm_tools.tune", r1["mcap"], "--json",
-                           "--write-config", str(cfg)], cwd=REPO, capture_output=True,
-                          text=True, timeout=RUN_TIMEOUT_S)
+    for attempt in range(1, RECORDINGS + 1):
+        first = run_bench("--scenario", "friction", "--set", f"plant.mass={PLANT_MASS}",
+                          "--out", str(tmp_path / f"run1-{attempt}"), *BENCH)
+        r1 = report_of(first)
+        assert r1["settled"], first.stdout + first.stderr
+        tune = subprocess.run([sys.executable, "-m", "otsm_tools.tune", r1["mcap"], "--json",
+                               "--write-config", str(cfg)], cwd=REPO, capture_output=True,
+                              text=True, timeout=RUN_TIMEOUT_S)
+        if tune.returncode != tune_cli.EXIT_NOT_IDENTIFIED or attempt == RECORDINGS:
+            break
+        print(f"recording {attempt} refused by otsm-tune, recorded again: {tune.stderr.strip()}")
     assert tune.returncode == 0, tune.stdout + tune.stderr
     res = json.loads(tune.stdout)
     assert abs(res["mass"] / PLANT_MASS - 1.0) < 0.10, res
@@ -55,5 +66,5 @@ def test_tune_a_heavier_axis_and_run_the_written_config(tmp_path: Path) -> None:
     print(f"m_hat {res['mass']:.4g} alpha {res['alpha']} predicted "
           f"{res['predicted_settling_time_s']:.3f} s ({res['regime']}), measured "
           f"{r2['settling_time_s']:.3f} s ({r2['regime']}); first run "
-          f"{r1['settling_time_s']:.3f} s ({r1['regime']})")
+          f"{r1['settling_time_s']:.3f} s ({r1['regime']}); perturbation {res['perturbation']['model']}")
     assert r2["settling_time_s"] == pytest.approx(res["predicted_settling_time_s"], rel=0.10)

@@ -56,6 +56,12 @@ FILTER_DISAGREEMENT = 0.1  # short and filter models disagreeing by more: the ve
 JACKKNIFE_BLOCKS = 10
 BLOCK_S = 0.02  # perturbation blocks
 FIT_FRACTION = 0.03  # a perturbation model "explains" the blocks to within this fraction of U
+#: Fewest perturbation blocks (BLOCK_S each) an estimate may rest on. A UML guest under host load
+#: stalls the drive every few ms: the uniform grid then kept 2-3 blocks of the usual ~54, and
+#: those told "no perturbation" for a friction axis (the prediction missed by 50-200 %). Reading
+#: xi from every interval's mean acceleration instead was tried and was no better (wrong sign of
+#: the mean on the same runs): too little clean data is refused, not guessed from.
+MIN_BLOCKS = 10
 LEAD, JMAX = 1, 3  # the tap range every model lives in: j = -LEAD .. JMAX
 
 
@@ -642,6 +648,8 @@ def identify(t: Any, x: Any, v: Any, u: Any, known: Any = None, *,
     g = fit.sol[: len(fit.model.taps)]
     taps = tuple(float(x_) for x_ in g / np.sum(g))
 
+    length = max(1, int(round(BLOCK_S / dt)))
+
     if irregular:  # xi from each interval's mean acceleration
         dv = np.diff(v)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -655,10 +663,14 @@ def identify(t: Any, x: Any, v: Any, u: Any, known: Any = None, *,
     good = np.zeros(m_int, dtype=bool)
     good[fit.rows.k[fit.keep]] = True  # intervals of rows that survived the trimming
     good &= xi_ok[:m_int]
-    length = max(1, int(round(BLOCK_S / dt)))
     t_mid = 0.5 * (t[:-1] + t[1:])[:m_int] - t[0]
     v_mid = 0.5 * (v[:-1] + v[1:])[:m_int]
     tb, xb, vb, x2b = _blocks(t_mid, xi, v_mid, v_mid - v_ref, good, weights[:m_int], length)
+    if tb.size < MIN_BLOCKS:
+        raise IdentificationError(
+            f"only {tb.size} stretches of {BLOCK_S * 1e3:g} ms are saturated and moving (at "
+            f"least {MIN_BLOCKS} needed): too little to estimate the perturbation; record a "
+            "longer move, or on a quieter machine (missed periods break the stretches)")
     sigma_w = fit.sigma / math.sqrt(6.0)
     noise = math.sqrt(2.0) * sigma_w / (length * dt * float(np.sum(g)))
     pert = _characterise(tb, xb, vb, x2b, noise, U)
