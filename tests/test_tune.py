@@ -136,6 +136,21 @@ def test_a_perturbation_resting_on_a_few_stretches_is_refused_with_the_count():
         identify(r.t, x, v, r.u[:-1], force_bound=r.force_bound, period_s=r.dt)
 
 
+def test_friction_is_told_from_two_braking_blocks_not_read_as_a_random_load():
+    """The flaky guest run: a move from rest overshoots briefly, so only 2 of ~54 blocks move
+    backwards. xi = -Fc*sign(v) on all of them is Coulomb friction, not a random binary load."""
+    from otsm_tools.tune.identify import _characterise
+
+    v = np.r_[np.full(50, 0.5), np.full(2, -0.05)]
+    xi = -0.5 * np.sign(v)
+    t = np.arange(v.size) * 0.02
+    est = _characterise(t, xi, v, v, 1e-6, 1.0)
+    assert est.model == {"friction": {"coulomb": pytest.approx(0.5)}}
+    assert est.directions == 2 and est.dissipative
+    one_way = _characterise(t[:50], xi[:50], v[:50], v[:50], 1e-6, 1.0)
+    assert one_way.directions == 1 and "one way" in one_way.character
+
+
 def test_applied_force_is_the_last_command_before_the_next_sample():
     enc = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 8.0]) * 1e-3
     cmd = np.array([0.3, 1.2, 1.9, 2.5]) * 1e-3  # two for interval 1, none for interval 3

@@ -500,7 +500,11 @@ def _characterise(t: np.ndarray, xi: np.ndarray, v: np.ndarray, x2: np.ndarray, 
     tol = max(3.0 * noise, FIT_FRACTION * force_bound)
     sv = np.sign(v)
     opposing = xi * sv
-    directions = 2 if (np.count_nonzero(sv > 0) >= 3 and np.count_nonzero(sv < 0) >= 3) else 1
+    # Both ways as soon as a block of each was seen: a move from rest overshoots only briefly,
+    # and a guest run with 2 braking blocks (where 3 were asked) read its Coulomb friction as
+    # a random binary load with a 1 s hold (the prediction then missed by 150 %). The fit below
+    # still has to explain every block to within tol to be chosen.
+    directions = 2 if (np.count_nonzero(sv > 0) >= 1 and np.count_nonzero(sv < 0) >= 1) else 1
     dissipative = bool(np.max(opposing) <= tol and np.mean(opposing) < -tol)
     cands: list[tuple[int, float, str, dict[str, dict[str, Any]]]] = []
 
